@@ -1,0 +1,164 @@
+"""State estimators from quantised encoder positions at the sample rate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Protocol
+
+import control
+import numpy as np
+from numpy.typing import NDArray
+
+from cip_ros.core.config import EncoderConfig, EstimatorConfig, PhysicalParameters
+from cip_ros.core.errors import ConfigError, DesignError, MessageError
+from cip_ros.core.model import augmented_model
+from cip_ros.core.records import JointPositions, PlantState
+
+
+class Estimator(Protocol):
+    """What the loop needs of an estimator."""
+
+    def update(self, measured: JointPositions, acceleration_m_s2: float) -> PlantState:
+        """Fuse one sample; ``acceleration_m_s2`` was applied over the previous sample."""
+
+    def reset(self) -> None:
+        """Forget the state; the next measurement initialises it."""
+
+
+@dataclass(frozen=True)
+class KalmanDesign:
+    """Steady-state discrete Kalman filter on the linearised model.
+
+    The model is the ZOH discretisation of the 4-state part of eqs. (3)-(4) with
+    the applied cart acceleration as known input. Process noise: unmodelled cart
+    and angular accelerations entering like the input (std from EstimatorConfig).
+    Measurement noise: encoder quantisation, variance (1 count)^2 / 12.
+
+    Attributes
+    ----------
+    a_d, b_d : ndarray (4, 4), (4, 1)
+        Discrete model.
+    c : ndarray (2, 4)
+        Measured outputs x and theta.
+    predictor_gain : ndarray (4, 2)
+        python-control ``dlqe`` gain L for x[k+1] = A x[k] + B u[k] + L (y[k] - C x[k]).
+    filter_gain : ndarray (4, 2)
+        M = P C^T (C P C^T + R)^-1, the correction of the current estimate.
+    prior_covariance : ndarray (4, 4)
+        Steady-state a-priori error covariance P.
+    """
+
+    a_d: NDArray[np.float64]
+    b_d: NDArray[np.float64]
+    c: NDArray[np.float64]
+    predictor_gain: NDArray[np.float64]
+    filter_gain: NDArray[np.float64]
+    prior_covariance: NDArray[np.float64]
+
+
+def design_kalman(model: PhysicalParameters, tuning: EstimatorConfig,
+                  encoder: EncoderConfig, dt_s: float) -> KalmanDesign:
+    """Design the steady-state Kalman filter."""
+    if not dt_s > 0.0:
+        raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
+    a_g, b_g = augmented_model(model)
+    a, b = a_g[:4, :4], b_g[:4]
+    g = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    c = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    sysd = control.c2d(control.ss(a, np.hstack([b, g]), c, 0.0), dt_s, method='zoh')
+    a_d = np.asarray(sysd.A)
+    b_d = np.asarray(sysd.B[:, :1])
+    g_d = np.asarray(sysd.B[:, 1:])
+    qn = np.diag([tuning.cart_accel_noise_m_s2**2, tuning.pendulum_accel_noise_rad_s2**2])
+    cart_lsb = 1.0 / encoder.cart_counts_per_m
+    pendulum_lsb = 2.0 * math.pi / encoder.pendulum_counts_per_rev
+    rn = np.diag([cart_lsb**2 / 12.0, pendulum_lsb**2 / 12.0])
+    try:
+        gain, p, _ = control.dlqe(a_d, g_d, c, qn, rn)
+    except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as err:
+        raise DesignError(f'Kalman design failed: {err}') from err
+    p = np.asarray(p)
+    m = p @ c.T @ np.linalg.inv(c @ p @ c.T + rn)
+    return KalmanDesign(a_d, b_d, c, np.asarray(gain), m, p)
+
+
+def _check(measured: JointPositions, acceleration_m_s2: float) -> None:
+    if not (math.isfinite(measured[0]) and math.isfinite(measured[1])
+            and math.isfinite(acceleration_m_s2)):
+        raise MessageError(f'estimator input {tuple(measured)}, {acceleration_m_s2!r} '
+                           f'is not finite')
+
+
+class KalmanEstimator:
+    """Current-estimate form: predict with the applied acceleration, correct with M."""
+
+    def __init__(self, model: PhysicalParameters, tuning: EstimatorConfig,
+                 encoder: EncoderConfig, dt_s: float) -> None:
+        self.design = design_kalman(model, tuning, encoder, dt_s)
+        self._a = [tuple(float(v) for v in row) for row in self.design.a_d]
+        self._b = tuple(float(v) for v in self.design.b_d[:, 0])
+        self._m = [tuple(float(v) for v in row) for row in self.design.filter_gain]
+        self._x: tuple[float, float, float, float] | None = None
+
+    def reset(self) -> None:
+        """Forget the state."""
+        self._x = None
+
+    def update(self, measured: JointPositions, acceleration_m_s2: float) -> PlantState:
+        """One predict-correct step."""
+        _check(measured, acceleration_m_s2)
+        x = self._x
+        if x is None:
+            self._x = (measured[0], 0.0, measured[1], 0.0)
+            return PlantState(*self._x)
+        a, b, m, u = self._a, self._b, self._m, acceleration_m_s2
+        p = [a[i][0] * x[0] + a[i][1] * x[1] + a[i][2] * x[2] + a[i][3] * x[3] + b[i] * u
+             for i in range(4)]
+        e0 = measured[0] - p[0]
+        e1 = measured[1] - p[2]
+        new = (p[0] + m[0][0] * e0 + m[0][1] * e1, p[1] + m[1][0] * e0 + m[1][1] * e1,
+               p[2] + m[2][0] * e0 + m[2][1] * e1, p[3] + m[3][0] * e0 + m[3][1] * e1)
+        self._x = new
+        return PlantState(*new)
+
+
+class DifferenceEstimator:
+    """Positions as measured; velocities from first-order low-passed differences."""
+
+    def __init__(self, tuning: EstimatorConfig, dt_s: float) -> None:
+        if not dt_s > 0.0:
+            raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
+        self.dt_s = dt_s
+        self.beta = math.exp(-2.0 * math.pi * tuning.difference_cutoff_hz * dt_s)
+        self._last: tuple[float, float, float, float] | None = None
+
+    def reset(self) -> None:
+        """Forget the state."""
+        self._last = None
+
+    def update(self, measured: JointPositions, acceleration_m_s2: float) -> PlantState:
+        """Filtered finite differences; the acceleration is not used."""
+        _check(measured, acceleration_m_s2)
+        last = self._last
+        if last is None:
+            new = (measured[0], 0.0, measured[1], 0.0)
+        else:
+            beta, inv_dt = self.beta, 1.0 / self.dt_s
+            new = (measured[0],
+                   beta * last[1] + (1.0 - beta) * (measured[0] - last[0]) * inv_dt,
+                   measured[1],
+                   beta * last[3] + (1.0 - beta) * (measured[1] - last[2]) * inv_dt)
+        self._last = new
+        return PlantState(*new)
+
+
+def make_estimator(model: PhysicalParameters, tuning: EstimatorConfig,
+                   encoder: EncoderConfig, dt_s: float) -> KalmanEstimator | DifferenceEstimator:
+    """Build the estimator named by ``tuning.estimator_type``."""
+    if tuning.estimator_type == 'kalman':
+        return KalmanEstimator(model, tuning, encoder, dt_s)
+    if tuning.estimator_type == 'difference':
+        return DifferenceEstimator(tuning, dt_s)
+    raise ConfigError(f'estimator.estimator_type = {tuning.estimator_type!r} is not one of '
+                      f'kalman, difference')

@@ -1,0 +1,20 @@
+"""Published figures of the paper, for side-by-side reports (never used by a controller)."""
+
+from __future__ import annotations
+
+# Table II: stabilisation, T = running time of the experiment.
+TABLE_II: dict[str, dict[str, float]] = {
+    'ilqr': {'iae_x': 1.6714, 'iae_theta': 0.1209, 'iac': 7.8814},
+    'smc': {'iae_x': 0.6233, 'iae_theta': 0.1292, 'iac': 16.0692},
+}
+
+# Table III: the present controller for several alpha (0.7 is Table II's row).
+TABLE_III: dict[float, dict[str, float]] = {
+    0.3: {'iae_x': 0.5855, 'iae_theta': 0.3160, 'iac': 74.5306},
+    0.5: {'iae_x': 0.5763, 'iae_theta': 0.1793, 'iac': 32.07},
+    0.7: TABLE_II['smc'],
+    0.9: {'iae_x': 0.6982, 'iae_theta': 0.1060, 'iac': 9.48},
+}
+
+# Text of Section IV: peak cart excursion in stabilisation (m).
+PEAK_CART_M: dict[str, float] = {'ilqr': 0.26, 'smc': 0.18}

@@ -1,0 +1,64 @@
+"""Commanded cart acceleration to stepper pulses: velocity, step rate, whole microsteps."""
+
+from __future__ import annotations
+
+import math
+
+from cip_ros.core.config import StepperConfig
+from cip_ros.core.errors import ConfigError, MessageError
+from cip_ros.core.records import StepperCommand
+
+
+class StepperDriver:
+    """Integrates the commanded acceleration into a step rate within the motor's limits.
+
+    Each sample the acceleration is clipped to +-``max_acceleration_m_s2``, the
+    velocity to +-``max_velocity_m_s``, and the step rate is held for the sample.
+    Whole microsteps are issued: a phase accumulator carries the fraction, so the
+    issued count never drifts more than half a microstep from the integrated rate.
+    Every limit that acts is flagged in the returned command.
+
+    The paper's matched disturbance d_m (eq. 7) is added to the commanded
+    acceleration here, before the limits: on a stepper rig this is where an
+    experiment injects it, since the motor cannot be pushed off its steps.
+    """
+
+    def __init__(self, config: StepperConfig, dt_s: float) -> None:
+        if not dt_s > 0.0:
+            raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
+        self.config = config
+        self.dt_s = dt_s
+        self.velocity_m_s = 0.0
+        self._exact_microsteps = 0.0
+        self.total_microsteps = 0
+
+    def _issue(self, velocity_m_s: float, accel_limited: bool,
+               rate_limited: bool) -> StepperCommand:
+        applied = (velocity_m_s - self.velocity_m_s) / self.dt_s
+        self.velocity_m_s = velocity_m_s
+        rate_hz = velocity_m_s * self.config.microsteps_per_m
+        self._exact_microsteps += rate_hz * self.dt_s
+        self.total_microsteps = math.floor(self._exact_microsteps + 0.5)
+        return StepperCommand(rate_hz, self.total_microsteps, applied, accel_limited,
+                              rate_limited)
+
+    def command(self, acceleration_m_s2: float, disturbance_m_s2: float = 0.0) -> StepperCommand:
+        """Apply one sample of commanded acceleration plus matched disturbance (m/s^2)."""
+        if not math.isfinite(acceleration_m_s2):
+            raise MessageError(f'commanded acceleration {acceleration_m_s2!r} m/s^2 is not '
+                               f'finite')
+        wanted = acceleration_m_s2 + disturbance_m_s2
+        a_max = self.config.max_acceleration_m_s2
+        accel = min(max(wanted, -a_max), a_max)
+        v_max = self.config.max_velocity_m_s
+        velocity = self.velocity_m_s + accel * self.dt_s
+        limited_velocity = min(max(velocity, -v_max), v_max)
+        return self._issue(limited_velocity, accel != wanted,
+                           limited_velocity != velocity)
+
+    def stop(self) -> StepperCommand:
+        """Ramp towards standstill at the acceleration limit for one sample."""
+        dv = self.config.max_acceleration_m_s2 * self.dt_s
+        v = self.velocity_m_s
+        velocity = 0.0 if abs(v) <= dv else v - math.copysign(dv, v)
+        return self._issue(velocity, False, False)

@@ -7,7 +7,15 @@ from setuptools import find_packages, setup
 PACKAGE = 'cip_ros'
 
 EXECUTABLES = {
+    'plant_sim': 'cip_ros.nodes.plant_sim:main',
+    'encoder_driver': 'cip_ros.nodes.encoder_driver:main',
+    'state_estimator': 'cip_ros.nodes.state_estimator:main',
+    'controller': 'cip_ros.nodes.controller:main',
+    'stepper_driver': 'cip_ros.nodes.stepper_driver:main',
+    'sim_graph': 'cip_ros.nodes.sim_graph:main',
     'simulate': 'cip_ros.simulate:main',
+    'analyze': 'cip_ros.analyze:main',
+    'repair': 'cip_ros.bags.repair:main',
 }
 
 setup(
@@ -19,6 +27,7 @@ setup(
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
         (f'share/{PACKAGE}/config', glob('config/*.yaml')),
+        (f'share/{PACKAGE}/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools'],
     zip_safe=False,

@@ -1,0 +1,389 @@
+"""Rebuild a complete, readable rosbag2 bag from what a killed recorder left.
+
+A SIGKILL leaves no metadata.yaml, a torn MCAP tail or an open sqlite3 transaction.
+
+MCAP is read with ``mcap``'s non-seeking ``StreamReader`` (it never looks for the
+footer or the summary, which a killed writer never wrote) and stops at the first record
+that is cut short; every message of the complete chunks before it is kept. An sqlite3
+file is copied with its hot journal, so SQLite rolls the unfinished transaction back and
+every committed message stays. Either way the messages are written into a new bag
+``DST`` with :class:`~cip_ros.bags.writer.BagWriter`, with the topics' definitions and
+QoS profiles and the run metadata of the sidecar ``run.yaml``.
+
+Command line::
+
+    repair SRC [DST]     # DST defaults to SRC_repaired
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+import logging
+from pathlib import Path
+import shutil
+import sqlite3
+import struct
+import sys
+import tempfile
+from typing import Any
+
+from mcap.exceptions import McapError, UnsupportedCompressionError
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.stream_reader import breakup_chunk, StreamReader
+import yaml
+
+from cip_ros.bags.writer import (
+    BagWriter,
+    decode_metadata_value,
+    METADATA_SIDECAR,
+    MetadataValue,
+    type_hash_of,
+)
+from cip_ros.core.errors import BagError
+
+_LOG = logging.getLogger(__name__)
+
+SQLITE_COMPANIONS = ('-journal', '-wal', '-shm')
+"""Files SQLite keeps beside a database; a hot journal must travel with it."""
+
+
+@dataclass(frozen=True)
+class RepairReport:
+    """What :func:`repair_bag` recovered.
+
+    Attributes
+    ----------
+    source, destination : Path
+    storage : str
+        ``mcap`` or ``sqlite3`` (the destination uses the source's storage).
+    message_counts : dict of str to int
+        Messages recovered per topic (topics without messages included).
+    source_was_complete : bool
+        The source had a metadata.yaml and an intact file (nothing was torn).
+    discarded_bytes : int
+        Bytes at the end of the MCAP file that held no complete chunk (0 for sqlite3).
+    first_log_time_ns, last_log_time_ns : int or None
+        Range of the recovered messages' log times.
+    metadata : dict
+        Run metadata carried over (from run.yaml or metadata.yaml ``custom_data``).
+    """
+
+    source: Path
+    destination: Path
+    storage: str
+    message_counts: dict[str, int]
+    source_was_complete: bool
+    discarded_bytes: int
+    first_log_time_ns: int | None
+    last_log_time_ns: int | None
+    metadata: dict[str, MetadataValue] = field(default_factory=dict)
+
+    @property
+    def total_messages(self) -> int:
+        """Messages recovered over all topics."""
+        return sum(self.message_counts.values())
+
+    def summary(self) -> str:
+        """Human-readable lines: one per topic and a total."""
+        width = max([len(t) for t in self.message_counts] + [5])
+        lines = [f'repaired {self.source} -> {self.destination} ({self.storage})']
+        for topic, count in self.message_counts.items():
+            lines.append(f'  {topic:<{width}}  {count:>9d}')
+        lines.append(f'  {"total":<{width}}  {self.total_messages:>9d}')
+        if self.first_log_time_ns is not None and self.last_log_time_ns is not None:
+            span = (self.last_log_time_ns - self.first_log_time_ns) * 1e-9
+            lines.append(f'  log time span {span:.3f} s')
+        if self.discarded_bytes:
+            lines.append(f'  discarded a torn tail of {self.discarded_bytes} bytes')
+        return '\n'.join(lines)
+
+
+@dataclass
+class _Stats:
+    counts: dict[str, int] = field(default_factory=dict)
+    first_ns: int | None = None
+    last_ns: int | None = None
+
+    def seen(self, topic: str, log_ns: int) -> None:
+        self.counts[topic] += 1
+        self.first_ns = log_ns if self.first_ns is None else min(self.first_ns, log_ns)
+        self.last_ns = log_ns if self.last_ns is None else max(self.last_ns, log_ns)
+
+
+def find_storage_file(src: Path) -> tuple[Path, str]:
+    """The storage file of a bag folder (or the file itself) and its storage id.
+
+    Raises
+    ------
+    BagError
+        If ``src`` is neither an .mcap/.db3 file nor a folder holding exactly one.
+    """
+    if src.is_file():
+        if src.suffix in ('.mcap', '.db3'):
+            return src, 'mcap' if src.suffix == '.mcap' else 'sqlite3'
+        msg = f'{src} is not a bag: expected a folder, an .mcap or a .db3 file'
+        raise BagError(msg)
+    if not src.is_dir():
+        msg = f'bag {src} does not exist'
+        raise BagError(msg)
+    files = sorted(p for p in src.iterdir() if p.suffix in ('.mcap', '.db3') and p.is_file())
+    if not files:
+        msg = f'{src} is no bag: it holds no .mcap or .db3 storage file'
+        raise BagError(msg)
+    if len(files) > 1:
+        msg = (f'{src} holds {len(files)} storage files ({", ".join(p.name for p in files)}); '
+               f'repair one at a time by naming the file')
+        raise BagError(msg)
+    return files[0], 'mcap' if files[0].suffix == '.mcap' else 'sqlite3'
+
+
+def _source_metadata(folder: Path) -> dict[str, MetadataValue]:
+    """Run metadata of the sidecar run.yaml, else of metadata.yaml custom_data."""
+    sidecar = folder / METADATA_SIDECAR
+    for path, key in ((sidecar, 'custom_data'), (folder / 'metadata.yaml', None)):
+        if not path.is_file():
+            continue
+        try:
+            document = yaml.safe_load(path.read_text(encoding='utf-8'))
+        except (OSError, yaml.YAMLError) as err:
+            _LOG.warning('ignoring unreadable %s: %s', path, err)
+            continue
+        if not isinstance(document, dict):
+            continue
+        if key is not None:
+            typed = document.get(key)
+            if isinstance(typed, dict):
+                return {str(k): v for k, v in typed.items()
+                        if v is None or isinstance(v, (str, int, float, bool))}
+        else:
+            info = document.get('rosbag2_bagfile_information') or {}
+            custom = info.get('custom_data') if isinstance(info, dict) else None
+            if isinstance(custom, dict):
+                return {str(k): decode_metadata_value(str(v)) for k, v in custom.items()}
+    return {}
+
+
+def _source_qos(folder: Path) -> dict[str, str]:
+    """Offered QoS text per topic from a surviving metadata.yaml (sqlite3 keeps its own)."""
+    path = folder / 'metadata.yaml'
+    if not path.is_file():
+        return {}
+    try:
+        info = (yaml.safe_load(path.read_text(encoding='utf-8')) or {}).get(
+            'rosbag2_bagfile_information') or {}
+        result: dict[str, str] = {}
+        for item in info.get('topics_with_message_count') or []:
+            meta = item['topic_metadata']
+            qos = meta.get('offered_qos_profiles')
+            result[meta['name']] = qos if isinstance(qos, str) else yaml.safe_dump(qos or [])
+        return result
+    except (OSError, yaml.YAMLError, AttributeError, KeyError, TypeError):
+        return {}
+
+
+def _mcap_records(path: Path) -> Iterator[tuple[Any, int]]:
+    """Records of an MCAP file and the byte offset after each; stops at a torn record."""
+    with path.open('rb') as stream:
+        reader = StreamReader(stream, emit_chunks=True, validate_crcs=True,
+                              record_size_limit=1 << 30)
+        records = reader.records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except (McapError, struct.error, EOFError, ValueError) as err:
+                _LOG.info('%s: stream ends at a torn record: %r', path, err)
+                return
+            yield record, stream.tell()
+
+
+def _repair_mcap(storage_file: Path, writer: BagWriter, qos: dict[str, str],
+                 stats: _Stats) -> tuple[bool, int]:
+    """Copy every message of the complete chunks; return (file was complete, bytes lost)."""
+    schemas: dict[int, Schema] = {}
+    topics: dict[int, str] = {}
+    good_end = 0
+    complete = False
+
+    def add_channel(channel: Channel) -> None:
+        if channel.id in topics:
+            return
+        schema = schemas.get(channel.schema_id)
+        if schema is None:
+            msg = f'{storage_file}: channel {channel.topic} refers to unknown schema'
+            raise BagError(msg)
+        msgdef = schema.data.decode('utf-8')
+        offered = qos.get(channel.topic)
+        if offered is None:
+            offered = channel.metadata.get('offered_qos_profiles') or None
+        try:
+            type_hash = type_hash_of(schema.name, msgdef) if schema.encoding == 'ros2msg' \
+                else None
+        except BagError:
+            type_hash = None
+        if type_hash is None:
+            writer.add_topic(channel.topic, schema.name, offered)
+        else:
+            writer.add_topic(channel.topic, schema.name, offered, msgdef=msgdef,
+                             type_hash=type_hash)
+        topics[channel.id] = channel.topic
+        stats.counts[channel.topic] = 0
+
+    def take(record: Any) -> None:
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            add_channel(record)
+        elif isinstance(record, Message):
+            topic = topics.get(record.channel_id)
+            if topic is None:
+                msg = f'{storage_file}: message of unknown channel {record.channel_id}'
+                raise BagError(msg)
+            writer.write(topic, record.log_time, record.data)
+            stats.seen(topic, record.log_time)
+
+    for record, end in _mcap_records(storage_file):
+        if isinstance(record, Chunk):
+            if record.compression == '' and len(record.data) != record.uncompressed_size:
+                break  # cut short by the kill
+            try:
+                inner = breakup_chunk(record, validate_crc=True)
+            except UnsupportedCompressionError as err:
+                msg = f'{storage_file}: chunk compression {record.compression!r}: {err}'
+                raise BagError(msg) from err
+            except (McapError, struct.error, EOFError, ValueError) as err:
+                _LOG.info('%s: dropping a damaged chunk: %r', storage_file, err)
+                break
+            for item in inner:
+                take(item)
+        elif isinstance(record, (DataEnd, Footer)):
+            complete = complete or isinstance(record, Footer)
+        else:
+            take(record)
+        good_end = end
+    size = storage_file.stat().st_size
+    return complete, 0 if complete else max(0, size - good_end)
+
+
+def _repair_sqlite(storage_file: Path, writer: BagWriter, stats: _Stats) -> None:
+    with tempfile.TemporaryDirectory(prefix='cip_repair_') as tmp:
+        copy = Path(tmp) / storage_file.name
+        shutil.copy2(storage_file, copy)
+        for suffix in SQLITE_COMPANIONS:
+            companion = storage_file.with_name(storage_file.name + suffix)
+            if companion.exists():
+                shutil.copy2(companion, copy.with_name(copy.name + suffix))
+        try:
+            conn = sqlite3.connect(str(copy))  # opening rolls a hot journal back
+            try:
+                definitions = {str(t): (str(e), str(d), str(h)) for t, e, d, h in conn.execute(
+                    'SELECT topic_type, encoding, encoded_message_definition, '
+                    'type_description_hash FROM message_definitions')}
+                topic_rows = list(conn.execute(
+                    'SELECT id, name, type, offered_qos_profiles FROM topics ORDER BY id'))
+                names: dict[int, str] = {}
+                for topic_id, name, msgtype, qos in topic_rows:
+                    encoding, msgdef, type_hash = definitions.get(msgtype, ('', '', ''))
+                    if encoding == 'ros2msg' and msgdef and type_hash:
+                        writer.add_topic(name, msgtype, qos or None, msgdef=msgdef,
+                                         type_hash=type_hash)
+                    else:
+                        writer.add_topic(name, msgtype, qos or None)
+                    names[int(topic_id)] = str(name)
+                    stats.counts[str(name)] = 0
+                for topic_id, log_ns, data in conn.execute(
+                        'SELECT topic_id, timestamp, data FROM messages ORDER BY id'):
+                    topic = names.get(int(topic_id))
+                    if topic is None:
+                        continue
+                    writer.write(topic, int(log_ns), bytes(data))
+                    stats.seen(topic, int(log_ns))
+            finally:
+                conn.close()
+        except sqlite3.Error as err:
+            msg = f'cannot read sqlite3 bag file {storage_file}: {err}'
+            raise BagError(msg) from err
+
+
+def default_destination(src: Path) -> Path:
+    """``SRC_repaired`` beside the source folder."""
+    folder = src if src.is_dir() else src.parent
+    return folder.with_name(folder.name + '_repaired')
+
+
+def repair_bag(src: str | Path, dst: str | Path | None = None) -> RepairReport:
+    """Rebuild a complete bag from a (possibly killed) recording.
+
+    Parameters
+    ----------
+    src : str or Path
+        The bag folder (or its .mcap/.db3 file) as a killed recorder left it; an intact
+        bag is copied as it is.
+    dst : str or Path, optional
+        New bag folder to create (default: ``SRC_repaired``); it must not exist.
+
+    Returns
+    -------
+    RepairReport
+
+    Raises
+    ------
+    BagError
+        If ``src`` holds no bag, ``dst`` exists, or the storage file cannot be read.
+    """
+    source = Path(src)
+    storage_file, storage = find_storage_file(source)
+    destination = Path(dst) if dst is not None else default_destination(source)
+    if destination.exists():
+        msg = f'repair destination {destination} exists already; name a new folder'
+        raise BagError(msg)
+    folder = storage_file.parent
+    metadata = _source_metadata(folder)
+    stats = _Stats()
+    try:
+        with BagWriter(destination, storage=storage) as writer:
+            if metadata:
+                writer.set_metadata(metadata)
+            if storage == 'mcap':
+                complete, discarded = _repair_mcap(storage_file, writer, _source_qos(folder),
+                                                   stats)
+            else:
+                _repair_sqlite(storage_file, writer, stats)
+                complete, discarded = True, 0
+    except BagError:
+        shutil.rmtree(destination, ignore_errors=True)
+        raise
+    if storage == 'mcap' and not stats.counts and not complete:
+        shutil.rmtree(destination, ignore_errors=True)
+        msg = (f'{storage_file} holds no complete MCAP chunk: the recorder was killed before '
+               f'its first flush, nothing to recover')
+        raise BagError(msg)
+    return RepairReport(
+        source=source, destination=destination, storage=storage,
+        message_counts=dict(stats.counts),
+        source_was_complete=complete and (folder / 'metadata.yaml').is_file(),
+        discarded_bytes=discarded, first_log_time_ns=stats.first_ns,
+        last_log_time_ns=stats.last_ns, metadata=metadata)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``repair SRC [DST]``: print the messages recovered per topic; exit 2 on an error."""
+    parser = argparse.ArgumentParser(
+        prog='repair', description='Rebuild a complete rosbag2 bag from a killed recording.')
+    parser.add_argument('src', help='bag folder (or .mcap/.db3 file) left by the recorder')
+    parser.add_argument('dst', nargs='?', help='new bag folder (default: SRC_repaired)')
+    args = parser.parse_args(argv)
+    try:
+        report = repair_bag(args.src, args.dst)
+    except BagError as err:
+        print(f'repair: error: {err}', file=sys.stderr)
+        return 2
+    print(report.summary())
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""The one seam between ROS messages and core records.
+
+No other module builds or reads loop messages field by field. Readers validate
+what they receive (joint names, array lengths, finite values) and raise
+MessageError with the reason, so a node can reject and count a bad sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import math
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import AccelStamped
+from sensor_msgs.msg import JointState
+
+from cip_ros.core.errors import MessageError
+from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
+from cip_ros.topics import (
+    CART_ENCODER,
+    CART_JOINT,
+    PENDULUM_ENCODER,
+    PENDULUM_JOINT,
+    STEPPER_JOINT,
+)
+
+JOINTS = [CART_JOINT, PENDULUM_JOINT]
+ENCODERS = [CART_ENCODER, PENDULUM_ENCODER]
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    """builtin_interfaces/Time to integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    """Integer nanoseconds to builtin_interfaces/Time."""
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def _joint_state(stamp: Time, names: list[str], position: Sequence[float],
+                 velocity: Sequence[float] = ()) -> JointState:
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = names
+    msg.position = [float(v) for v in position]
+    msg.velocity = [float(v) for v in velocity]
+    return msg
+
+
+def _values(msg: JointState, names: list[str], field: str, what: str) -> list[float]:
+    if list(msg.name) != names:
+        raise MessageError(f'{what}: joint names {list(msg.name)} are not {names}')
+    values = [float(v) for v in getattr(msg, field)]
+    if len(values) != len(names):
+        raise MessageError(f'{what}: {field} has {len(values)} entries, needs {len(names)}')
+    if not all(math.isfinite(v) for v in values):
+        raise MessageError(f'{what}: {field} {values} is not finite')
+    return values
+
+
+def counts_to_msg(counts: EncoderCounts, stamp: Time) -> JointState:
+    """Raw encoder counts as JointState (position in counts)."""
+    return _joint_state(stamp, ENCODERS, counts)
+
+
+def msg_to_counts(msg: JointState) -> EncoderCounts:
+    """JointState of raw counts to EncoderCounts; counts must be whole numbers."""
+    values = _values(msg, ENCODERS, 'position', 'encoder counts')
+    if any(v != round(v) for v in values):
+        raise MessageError(f'encoder counts {values} are not whole numbers')
+    return EncoderCounts(int(values[0]), int(values[1]))
+
+
+def positions_to_msg(positions: JointPositions, stamp: Time) -> JointState:
+    """Measured joint positions (m, rad) as JointState."""
+    return _joint_state(stamp, JOINTS, positions)
+
+
+def msg_to_positions(msg: JointState) -> JointPositions:
+    """JointState of measured positions to JointPositions."""
+    return JointPositions(*_values(msg, JOINTS, 'position', 'joint positions'))
+
+
+def state_to_msg(state: PlantState, stamp: Time) -> JointState:
+    """Full state as JointState: positions (m, rad) and velocities (m/s, rad/s)."""
+    return _joint_state(stamp, JOINTS, (state[0], state[2]), (state[1], state[3]))
+
+
+def msg_to_state(msg: JointState) -> PlantState:
+    """JointState with positions and velocities to PlantState."""
+    p = _values(msg, JOINTS, 'position', 'state')
+    v = _values(msg, JOINTS, 'velocity', 'state')
+    return PlantState(p[0], v[0], p[1], v[1])
+
+
+def accel_to_msg(acceleration_m_s2: float, stamp: Time) -> AccelStamped:
+    """A cart acceleration (m/s^2) as AccelStamped (accel.linear.x)."""
+    msg = AccelStamped()
+    msg.header.stamp = stamp
+    msg.accel.linear.x = float(acceleration_m_s2)
+    return msg
+
+
+def msg_to_accel(msg: AccelStamped) -> float:
+    """AccelStamped to the cart acceleration (m/s^2); must be finite."""
+    value = float(msg.accel.linear.x)
+    if not math.isfinite(value):
+        raise MessageError(f'acceleration {value!r} m/s^2 is not finite')
+    return value
+
+
+def stepper_to_msg(command: StepperCommand, stamp: Time) -> JointState:
+    """Stepper pulses as JointState: total microsteps, step rate (microsteps/s)."""
+    return _joint_state(stamp, [STEPPER_JOINT], (float(command.total_microsteps),),
+                        (command.step_rate_hz,))
+
+
+def msg_to_stepper(msg: JointState) -> tuple[float, int]:
+    """JointState of stepper pulses to (step rate in Hz, total microsteps)."""
+    position = _values(msg, [STEPPER_JOINT], 'position', 'stepper command')
+    rate = _values(msg, [STEPPER_JOINT], 'velocity', 'stepper command')
+    if position[0] != round(position[0]):
+        raise MessageError(f'stepper total {position[0]} is not a whole number of microsteps')
+    return rate[0], int(position[0])

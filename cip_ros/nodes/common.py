@@ -1,0 +1,265 @@
+"""What every cip_ros node shares: QoS, validated parameters, logging, spinning.
+
+Parameters come from the core's configuration specs, so each limit is written once
+(cip_ros.core.config). The set-parameters callback is registered before anything is
+declared, so ``--params-file`` and ``-p`` overrides are checked the same way as
+runtime changes; a rejected runtime change keeps the old value running.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+import logging
+import math
+import sys
+from typing import Any
+
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+import rclpy
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterException,
+)
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+
+from cip_ros.core.config import check_value, Config, from_flat, parameter_specs, ParameterSpec
+from cip_ros.core.errors import CipError, ConfigError
+
+# Loop publishers keep 100 samples (0.1 s) so a reliable recorder that falls behind
+# briefly still gets every message; loop subscribers keep only the newest sample,
+# so a consumer that falls behind acts on the latest one, not a backlog.
+LOOP_PUBLISHER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                                history=HistoryPolicy.KEEP_LAST, depth=100,
+                                durability=DurabilityPolicy.VOLATILE)
+LOOP_SUBSCRIBER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                                 history=HistoryPolicy.KEEP_LAST, depth=1,
+                                 durability=DurabilityPolicy.VOLATILE)
+RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                          history=HistoryPolicy.KEEP_LAST, depth=2000,
+                          durability=DurabilityPolicy.VOLATILE)
+
+STEADY_CLOCK = Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def spec(name: str, default: Any, units: str, description: str, *,
+         low: float | None = None, high: float | None = None, low_open: bool = False,
+         high_open: bool = False, choices: tuple[str, ...] | None = None) -> ParameterSpec:
+    """A node-local parameter spec (not part of the core Config)."""
+    return ParameterSpec(name, default, units, description, low, high, low_open, high_open,
+                         choices, None)
+
+
+def _descriptor(s: ParameterSpec) -> ParameterDescriptor:
+    limits = []
+    if s.low is not None:
+        limits.append(f'{">" if s.low_open else ">="} {s.low:g}')
+    if s.high is not None:
+        limits.append(f'{"<" if s.high_open else "<="} {s.high:g}')
+    if s.choices:
+        limits.append('one of ' + ', '.join(s.choices))
+    if s.length:
+        limits.append(f'{s.length} entries')
+    units = f' [{s.units}]' if s.units else ''
+    d = ParameterDescriptor(name=s.name, description=f'{s.description}{units}',
+                            additional_constraints='; '.join(limits),
+                            dynamic_typing=s.choices is None and not isinstance(s.default,
+                                                                                 (bool, str)))
+    if s.low is not None and s.high is not None and s.length is None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(s.low),
+                                                     to_value=float(s.high), step=0.0)]
+    return d
+
+
+def _ros_default(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return [float(v) for v in value]
+    return value
+
+
+def _check_local(s: ParameterSpec, value: Any) -> Any:
+    if isinstance(s.default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f'{s.name} = {value!r} must be true or false')
+        return value
+    if isinstance(s.default, int) and s.choices is None:
+        number = check_value(s, value)
+        if number != int(number):
+            raise ConfigError(f'{s.name} = {value!r} must be a whole number')
+        return int(number)
+    if isinstance(s.default, str) and s.choices is None:
+        if not isinstance(value, str):
+            raise ConfigError(f'{s.name} = {value!r} must be a string')
+        return value
+    return check_value(s, value)
+
+
+class NodeParameters:
+    """Declares and validates a node's parameters; keeps the current Config.
+
+    Parameters
+    ----------
+    node : Node
+    sections : sequence of str
+        Core configuration sections the node uses ('top', 'controller', 'model', ...).
+    local : sequence of ParameterSpec
+        Parameters of this node only; their values are in ``values``.
+    check : callable, optional
+        Extra check of a candidate (Config, values); raise CipError to reject.
+    on_change : callable, optional
+        Called with the new (Config, values) after an accepted runtime change.
+    computed : sequence of (name, default)
+        Parameters the node publishes (gains); outside changes are rejected.
+    """
+
+    def __init__(self, node: Node, sections: Sequence[str], local: Sequence[ParameterSpec] = (),
+                 check: Callable[[Config, dict[str, Any]], None] | None = None,
+                 on_change: Callable[[Config, dict[str, Any]], None] | None = None,
+                 computed: Iterable[tuple[str, Any]] = ()) -> None:
+        self._node = node
+        self._core = {s.name: s for s in parameter_specs(*sections)}
+        self._local = {s.name: s for s in local}
+        self._check = check
+        self._on_change = on_change
+        self._computed = dict(computed)
+        self._internal = False
+        self._declaring = True
+        self.config = Config()
+        self.values: dict[str, Any] = {s.name: s.default for s in local}
+        node.add_on_set_parameters_callback(self._validate)
+        try:
+            for s in [*self._core.values(), *self._local.values()]:
+                node.declare_parameter(s.name, _ros_default(s.default), _descriptor(s))
+            for name, default in self._computed.items():
+                node.declare_parameter(name, default, ParameterDescriptor(
+                    name=name, description='computed by the node; read it, do not set it'))
+        except (InvalidParameterValueException, InvalidParameterTypeException,
+                ParameterException) as err:
+            raise ConfigError(f'node {node.get_name()}: {err}') from err
+        self._declaring = False
+        if self._check is not None:
+            try:
+                self._check(self.config, self.values)
+            except CipError as err:
+                raise ConfigError(f'node {node.get_name()}: {err}') from err
+        node.add_post_set_parameters_callback(self._applied)
+
+    def _candidate(self, params: Sequence[Parameter[Any]]) -> tuple[Config, dict[str, Any]]:
+        core: dict[str, Any] = {}
+        values = dict(self.values)
+        for p in params:
+            if p.name in self._core:
+                core[p.name] = p.value
+            elif p.name in self._local:
+                values[p.name] = _check_local(self._local[p.name], p.value)
+        return from_flat(core, self.config), values
+
+    def _validate(self, params: list[Parameter[Any]]) -> SetParametersResult:
+        if not self._declaring and not self._internal and any(
+                p.name in self._computed for p in params):
+            names = [p.name for p in params if p.name in self._computed]
+            return SetParametersResult(successful=False,
+                                       reason=f'{", ".join(names)} are computed by the node')
+        try:
+            config, values = self._candidate(params)
+            if not self._declaring and self._check is not None:
+                self._check(config, values)
+        except CipError as err:
+            self._node.get_logger().warning(f'rejected parameter change: {err}')
+            return SetParametersResult(successful=False, reason=str(err))
+        self.config, self.values = config, values
+        return SetParametersResult(successful=True)
+
+    def _applied(self, params: list[Parameter[Any]]) -> None:
+        if self._internal or self._on_change is None:
+            return
+        if any(p.name in self._core or p.name in self._local for p in params):
+            self._on_change(self.config, self.values)
+
+    def publish_computed(self, values: dict[str, Any]) -> None:
+        """Set the node's computed parameters (for example the designed gains)."""
+        self._internal = True
+        try:
+            self._node.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+        finally:
+            self._internal = False
+
+
+class _RclpyHandler(logging.Handler):
+    def __init__(self, node: Node) -> None:
+        super().__init__()
+        self._logger = node.get_logger()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        message = self.format(record)
+        if record.levelno >= logging.ERROR:
+            self._logger.error(message)
+        elif record.levelno >= logging.WARNING:
+            self._logger.warning(message)
+        elif record.levelno >= logging.INFO:
+            self._logger.info(message)
+        else:
+            self._logger.debug(message)
+
+
+def route_core_logging(node: Node) -> None:
+    """Send the core's ``logging`` records to this node's rclpy logger."""
+    core = logging.getLogger('cip_ros.core')
+    if not any(isinstance(h, _RclpyHandler) for h in core.handlers):
+        core.addHandler(_RclpyHandler(node))
+        core.setLevel(logging.INFO)
+        core.propagate = False
+
+
+def ns_to_s(ns: int) -> float:
+    """Nanoseconds to seconds."""
+    return ns * 1e-9
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """q-th percentile of a sample (NaN when empty)."""
+    if not values:
+        return math.nan
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, int(math.ceil(q / 100.0 * len(ordered))) - 1))]
+
+
+def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
+               until: Callable[[Sequence[Node]], Future[bool] | None] | None = None) -> int:
+    """Create nodes, spin them on one EventsExecutor, shut down cleanly.
+
+    Returns the process exit code: 0, or 1 when a node could not start (the reason,
+    with the parameter, value and limit, is logged).
+    """
+    rclpy.init(args=args)
+    nodes: list[Node] = []
+    code = 0
+    try:
+        for factory in factories:
+            nodes.append(factory())
+        executor = EventsExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        future = until(nodes) if until is not None else None
+        future = future if future is not None else Future[bool]()
+        # With a timeout: the EventsExecutor's spin() and untimed spin_until_future_complete
+        # poll, keeping a quarter of a core busy on an idle node; timed waits sleep.
+        while rclpy.ok() and not future.done():
+            executor.spin_until_future_complete(future, timeout_sec=0.5)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except CipError as err:
+        print(f'[FATAL] {err}', file=sys.stderr)
+        code = 1
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,71 @@
+"""The graph's topic contract: names, message types, joint names (ROS-free).
+
+Every loop message carries, in ``header.stamp``, the stamp of the encoder sample it
+derives from, so per-hop and end-to-end latency can be computed from a bag. Names
+are relative to the node namespace (default ``/cip``), except ``/clock`` and
+``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+NAMESPACE = '/cip'
+
+JOINT_STATE = 'sensor_msgs/msg/JointState'
+ACCEL_STAMPED = 'geometry_msgs/msg/AccelStamped'
+CLOCK = 'rosgraph_msgs/msg/Clock'
+DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
+
+CART_JOINT = 'cart'
+PENDULUM_JOINT = 'pendulum'
+CART_ENCODER = 'cart_encoder'
+PENDULUM_ENCODER = 'pendulum_encoder'
+STEPPER_JOINT = 'cart_stepper'
+
+
+class Topic(NamedTuple):
+    """One topic of the graph."""
+
+    name: str
+    msgtype: str
+    producer: str
+    consumers: str
+    content: str
+
+
+ENCODER_COUNTS = Topic(
+    'encoder/counts', JOINT_STATE, 'plant_sim (or the rig)', 'encoder_driver',
+    'raw encoder counts: name [cart_encoder, pendulum_encoder], position in counts')
+JOINT_POSITIONS = Topic(
+    'joint_states', JOINT_STATE, 'encoder_driver', 'state_estimator',
+    'measured positions: name [cart, pendulum], position [m, rad]')
+STATE_ESTIMATE = Topic(
+    'state_estimate', JOINT_STATE, 'state_estimator', 'controller',
+    'estimated state: name [cart, pendulum], position [m, rad], velocity [m/s, rad/s]')
+COMMAND = Topic(
+    'command', ACCEL_STAMPED, 'controller', 'stepper_driver',
+    'commanded cart acceleration u: accel.linear.x (m/s^2)')
+STEPPER_COMMAND = Topic(
+    'stepper/command', JOINT_STATE, 'stepper_driver', 'plant_sim (or the rig)',
+    'pulses: name [cart_stepper], position = total microsteps issued, '
+    'velocity = step rate (microsteps/s, sign = direction)')
+APPLIED_ACCELERATION = Topic(
+    'stepper/applied_acceleration', ACCEL_STAMPED, 'stepper_driver', 'state_estimator',
+    'acceleration after the stepper limits, matched disturbance included: '
+    'accel.linear.x (m/s^2)')
+DISTURBANCE = Topic(
+    'disturbance', ACCEL_STAMPED, 'stepper_driver', 'analysis',
+    'matched disturbance d_m injected at the actuator: accel.linear.x (m/s^2)')
+TRUE_STATE = Topic(
+    'ground_truth/state', JOINT_STATE, 'plant_sim', 'analysis',
+    'true state: name [cart, pendulum], position [m, rad], velocity [m/s, rad/s]')
+
+LOOP_TOPICS = (ENCODER_COUNTS, JOINT_POSITIONS, STATE_ESTIMATE, COMMAND, STEPPER_COMMAND,
+               APPLIED_ACCELERATION, DISTURBANCE, TRUE_STATE)
+"""Every per-sample topic, in loop order (recorded at the sample rate)."""
+
+
+def resolve(topic: Topic, namespace: str = NAMESPACE) -> str:
+    """Absolute topic name in ``namespace``."""
+    return f'{namespace.rstrip("/")}/{topic.name}'

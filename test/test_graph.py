@@ -1,0 +1,163 @@
+"""Graph tests: real processes, started as ``ros2 run`` would start them.
+
+Each test uses its own ROS_DOMAIN_ID and waits for matched endpoints or services,
+never a fixed sleep: the plant does not start before its subscribers are there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+import contextlib
+import os
+from pathlib import Path
+import py_compile
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+from graph_tools import fresh_domain_id, Probe, ROOT, ros_env, stop_all
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter_client import AsyncParameterClient
+
+from cip_ros.core.config import Config, load_config
+from cip_ros.core.design import design_sliding_surface
+from cip_ros.core.runner import run_closed_loop
+from cip_ros.core.scenarios import Scenario
+
+LOOP = ('encoder_driver', 'state_estimator', 'controller', 'stepper_driver')
+PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
+
+
+@pytest.fixture(scope='module')
+def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """cip_ros built with colcon into a temporary workspace; its install/ folder."""
+    ws = tmp_path_factory.mktemp('ws')
+    src = ws / 'src' / 'cip_ros'
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        '.venv', '.git', 'build', 'install', 'log', '__pycache__', '*.egg-info', 'reports'))
+    env = dict(os.environ)
+    env['PATH'] = f'{Path(sys.executable).parent}:{env["PATH"]}'
+    out = subprocess.run(['colcon', 'build', '--base-paths', 'src'], cwd=ws, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return ws / 'install'
+
+
+def ros2_run(install: Path, executable: str, args: list[str], domain_id: int,
+             log: Path) -> subprocess.Popen[bytes]:
+    """What ``ros2 run cip_ros EXE ARGS`` does: source the workspace, exec lib/cip_ros/EXE."""
+    exe = install / 'cip_ros' / 'lib' / 'cip_ros' / executable
+    assert exe.is_file(), f'{exe} is not installed'
+    script = f'. "{install}/setup.sh" && exec "{exe}" "$@"'
+    handle = log.open('wb')
+    env = ros_env(domain_id)
+    env['PATH'] = f'{Path(sys.executable).parent}:{env["PATH"]}'
+    return subprocess.Popen(['bash', '-c', script, executable, *args], env=env,
+                            stdout=handle, stderr=subprocess.STDOUT)
+
+
+@contextlib.contextmanager
+def ros_context(domain_id: int) -> Iterator[Context]:
+    """An rclpy context of its own on ``domain_id``."""
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_ros2_run_controller_with_alpha(colcon_install: Path, tmp_path: Path) -> None:
+    domain = fresh_domain_id()
+    proc = ros2_run(colcon_install, 'controller', ['--ros-args', '-p', 'alpha:=0.7'], domain,
+                    tmp_path / 'controller.log')
+    try:
+        with ros_context(domain) as context:
+            node = rclpy.create_node('checker', context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            client = AsyncParameterClient(node, '/cip/controller')
+            assert client.wait_for_services(timeout_sec=30.0), 'controller never came up'
+            future = client.get_parameters(['alpha', 'controller_type', 'gains.k', 'gains.c'])
+            executor.spin_until_future_complete(future, timeout_sec=10.0)
+            values = [v for v in future.result().values]
+            node.destroy_node()
+    finally:
+        stop_all([proc])
+    alpha, kind, k, c = (values[0].double_value, values[1].string_value,
+                         list(values[2].double_array_value), list(values[3].double_array_value))
+    assert alpha == 0.7
+    assert kind == 'smc'
+    surface = design_sliding_surface(Config().model, Config().controller)
+    np.testing.assert_allclose(k, surface.lqr.k, rtol=1e-12)
+    np.testing.assert_allclose(c, surface.c, rtol=1e-12)
+    assert proc.returncode == 0, (tmp_path / 'controller.log').read_text()
+
+
+def _observe(domain: int, until_exit: subprocess.Popen[bytes], timeout: float) -> Probe:
+    """Record with a probe until the process exits."""
+    with ros_context(domain) as context:
+        executor = SingleThreadedExecutor(context=context)
+        probe = Probe(context=context)
+        executor.add_node(probe)
+        deadline = time.monotonic() + timeout
+        while until_exit.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        for _ in range(20):  # what is still in flight
+            executor.spin_once(timeout_sec=0.01)
+        probe.destroy_node()
+    assert until_exit.poll() is not None, 'the plant did not finish in time'
+    return probe
+
+
+def test_five_processes_balance_in_lockstep(colcon_install: Path, tmp_path: Path,
+                                            stabilization: Scenario) -> None:
+    domain = fresh_domain_id()
+    common = ['--ros-args', '--params-file', PARAMS]
+    loop = [ros2_run(colcon_install, exe, [*common, '-p', 'use_sim_time:=true'], domain,
+                     tmp_path / f'{exe}.log') for exe in LOOP]
+    plant = ros2_run(colcon_install, 'plant_sim',
+                     [*common, '-p', 'duration_s:=5.0', '-p', 'wait_for_subscribers:=2'],
+                     domain, tmp_path / 'plant_sim.log')
+    try:
+        probe = _observe(domain, plant, timeout=180.0)
+    finally:
+        stop_all([plant, *loop])
+    logs = {p.name: p.read_text() for p in tmp_path.glob('*.log')}
+    assert plant.returncode == 0, logs
+    _, truth, commands = probe.arrays()
+    assert len(truth) == 5001, logs['plant_sim.log']
+    assert np.max(np.abs(truth[-1000:, 2])) < 0.02
+    ref = run_closed_loop(load_config(PARAMS), stabilization, duration_s=5.0)
+    np.testing.assert_array_equal(truth, ref.true_state)
+    for p in loop:
+        assert p.returncode == 0, logs
+
+
+def test_bad_parameter_file_exits_nonzero_with_reason(tmp_path: Path) -> None:
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('/**:\n  ros__parameters:\n    alpha: 1.5\n')
+    for exe in ('controller', 'sim_graph'):
+        out = subprocess.run([str(Path(sys.executable).parent / exe), '--ros-args',
+                              '--params-file', str(bad)], env=ros_env(fresh_domain_id()),
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode != 0
+        assert 'alpha' in out.stderr + out.stdout and '1.5' in out.stderr + out.stdout
+
+
+def test_launch_file_names_installed_executables() -> None:
+    launch = ROOT / 'launch' / 'cip_ros.launch.py'
+    py_compile.compile(str(launch), doraise=True)
+    text = launch.read_text()
+    named = set(re.findall(r"executable='(\w+)'", text))
+    named |= set(re.findall(r"'(\w+)'", text.split('LOOP_EXECUTABLES = ')[1].split(')')[0]))
+    setup = (ROOT / 'setup.py').read_text()
+    installed = set(re.findall(r"^\s+'(\w+)': 'cip_ros\.", setup, flags=re.M))
+    assert {'plant_sim', *LOOP} <= named
+    assert named <= installed

@@ -1,0 +1,125 @@
+"""In-process node tests: the composed graph on one EventsExecutor."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+import dataclasses
+import sys
+
+from graph_tools import fresh_domain_id, Probe
+import numpy as np
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from cip_ros.core.config import Config
+from cip_ros.core.runner import run_closed_loop
+from cip_ros.core.scenarios import Scenario
+from cip_ros.nodes.common import spin_nodes
+from cip_ros.nodes.controller import ControllerNode
+from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+
+
+def _run_graph(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
+               make_probe: Callable[[], Probe] = Probe) -> tuple[Probe, list[Node]]:
+    """Run the composed graph plus a probe; return the probe and the graph's nodes."""
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    nodes: list[Node] = []
+
+    def keep(factory: Callable[[], Node]) -> Callable[[], Node]:
+        def make() -> Node:
+            nodes.append(factory())
+            return nodes[-1]
+        return make
+
+    factories = [keep(f) for f in graph_factories([lambda sim_time: make_probe()])]
+    code = spin_nodes(factories, ['--ros-args', '-p', 'wait_for_subscribers:=2', *ros_args],
+                      until=plant_finished)
+    assert code == 0
+    probe = nodes[-1]
+    assert isinstance(probe, Probe)
+    return probe, nodes[:-1]
+
+
+@pytest.mark.parametrize('controller', ['ilqr', 'smc'])
+def test_lockstep_graph_equals_offline_runner(monkeypatch: pytest.MonkeyPatch,
+                                              stabilization: Scenario,
+                                              controller: str) -> None:
+    probe, _ = _run_graph(monkeypatch, ['-p', 'duration_s:=4.0',
+                                        '-p', f'controller_type:={controller}'])
+    _, truth, commands = probe.arrays()
+    config = Config()
+    config = dataclasses.replace(config, controller=dataclasses.replace(
+        config.controller, controller_type=controller))
+    ref = run_closed_loop(config, stabilization, duration_s=4.0)
+    assert truth.shape == ref.true_state.shape
+    # Sample by sample, to the last bit.
+    np.testing.assert_array_equal(truth, ref.true_state)
+    np.testing.assert_array_equal(commands, ref.command_m_s2)
+
+
+def test_controller_switch_on_a_running_graph_is_bumpless(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    controllers: list[ControllerNode] = []
+
+    def switch(probe: Probe, n: int, u: float) -> None:
+        if n == 1500:
+            result = controllers[0].set_parameters([Parameter('controller_type',
+                                                              value='ilqr')])[0]
+            assert result.successful, result.reason
+
+    def make_probe() -> Probe:
+        return Probe(on_command=switch)
+
+    original = graph_factories
+
+    def capture(extra: list[Callable[[bool], Node]]) -> list[Callable[[], Node]]:
+        factories = original(extra)
+        controller_factory = factories[3]
+
+        def make_controller() -> Node:
+            node = controller_factory()
+            assert isinstance(node, ControllerNode)
+            controllers.append(node)
+            return node
+        factories[3] = make_controller
+        return factories
+
+    monkeypatch.setattr(sys.modules[__name__], 'graph_factories', capture)
+    probe, _ = _run_graph(monkeypatch, ['-p', 'duration_s:=3.0', '-p', 'controller_type:=smc'],
+                          make_probe)
+    assert controllers[0].params.config.controller.controller_type == 'ilqr'
+    _, truth, u = probe.arrays()
+    du = np.abs(np.diff(u))
+    # The step at the switch (command 1500 -> 1501) is no larger than the loop's
+    # ordinary sample-to-sample changes before it.
+    assert du[1500] <= np.percentile(du[1000:1500], 99) + 1e-9
+    assert np.max(np.abs(truth[-500:, 2])) < 0.05
+
+
+def test_runtime_parameter_changes_are_validated(monkeypatch: pytest.MonkeyPatch) -> None:
+    import rclpy
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    rclpy.init()
+    try:
+        node = ControllerNode()
+        k_before = list(node.get_parameter('gains.k').value)
+        # The descriptor's range (rclpy's message) or the core's check: either names
+        # the parameter, the value and the limit.
+        for name, value, words in (('alpha', 1.5, ('alpha', '1.5', '1.0')),
+                                   ('alpha', 0.0, ('alpha = 0.0 must be > 0',)),
+                                   ('alpha', -0.1, ('alpha', '-0.1', '0.0')),
+                                   ('k_sw', 0.0, ('k_sw = 0.0 must be > 0',)),
+                                   ('gains.k', [1.0] * 5, ('computed by the node',))):
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful
+            assert all(w in result.reason for w in words), result.reason
+        assert node.get_parameter('alpha').value == 0.7
+        assert node.params.config.controller.alpha == 0.7
+        result = node.set_parameters([Parameter('q_diag', value=[0.1, 0.001, 0.05, 0.002,
+                                                                  0.1])])[0]
+        assert result.successful
+        assert list(node.get_parameter('gains.k').value) != k_before
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()

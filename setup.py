@@ -13,7 +13,9 @@ EXECUTABLES = {
     'controller': 'cip_ros.nodes.controller:main',
     'stepper_driver': 'cip_ros.nodes.stepper_driver:main',
     'sim_graph': 'cip_ros.nodes.sim_graph:main',
+    'recorder': 'cip_ros.nodes.recorder:main',
     'simulate': 'cip_ros.simulate:main',
+    'experiment': 'cip_ros.experiment:main',
     'analyze': 'cip_ros.analyze:main',
     'repair': 'cip_ros.bags.repair:main',
 }

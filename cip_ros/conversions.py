@@ -1,6 +1,8 @@
 """The one seam between ROS messages and core records.
 
-No other module builds or reads loop messages field by field. Readers validate
+No other module builds or reads loop messages field by field. Writers take an
+optional message to fill in place (a node reuses one per topic: building a message
+costs several times more than filling one, at 1 kHz on every hop). Readers validate
 what they receive (joint names, array lengths, finite values) and raise
 MessageError with the reason, so a node can reject and count a bad sample.
 """
@@ -40,10 +42,11 @@ def ns_to_stamp(ns: int) -> Time:
 
 
 def _joint_state(stamp: Time, names: list[str], position: Sequence[float],
-                 velocity: Sequence[float] = ()) -> JointState:
-    msg = JointState()
+                 velocity: Sequence[float] = (), msg: JointState | None = None) -> JointState:
+    if msg is None:
+        msg = JointState()
+        msg.name = names
     msg.header.stamp = stamp
-    msg.name = names
     msg.position = [float(v) for v in position]
     msg.velocity = [float(v) for v in velocity]
     return msg
@@ -60,9 +63,10 @@ def _values(msg: JointState, names: list[str], field: str, what: str) -> list[fl
     return values
 
 
-def counts_to_msg(counts: EncoderCounts, stamp: Time) -> JointState:
+def counts_to_msg(counts: EncoderCounts, stamp: Time,
+                  msg: JointState | None = None) -> JointState:
     """Raw encoder counts as JointState (position in counts)."""
-    return _joint_state(stamp, ENCODERS, counts)
+    return _joint_state(stamp, ENCODERS, counts, msg=msg)
 
 
 def msg_to_counts(msg: JointState) -> EncoderCounts:
@@ -73,9 +77,10 @@ def msg_to_counts(msg: JointState) -> EncoderCounts:
     return EncoderCounts(int(values[0]), int(values[1]))
 
 
-def positions_to_msg(positions: JointPositions, stamp: Time) -> JointState:
+def positions_to_msg(positions: JointPositions, stamp: Time,
+                     msg: JointState | None = None) -> JointState:
     """Measured joint positions (m, rad) as JointState."""
-    return _joint_state(stamp, JOINTS, positions)
+    return _joint_state(stamp, JOINTS, positions, msg=msg)
 
 
 def msg_to_positions(msg: JointState) -> JointPositions:
@@ -83,9 +88,9 @@ def msg_to_positions(msg: JointState) -> JointPositions:
     return JointPositions(*_values(msg, JOINTS, 'position', 'joint positions'))
 
 
-def state_to_msg(state: PlantState, stamp: Time) -> JointState:
+def state_to_msg(state: PlantState, stamp: Time, msg: JointState | None = None) -> JointState:
     """Full state as JointState: positions (m, rad) and velocities (m/s, rad/s)."""
-    return _joint_state(stamp, JOINTS, (state[0], state[2]), (state[1], state[3]))
+    return _joint_state(stamp, JOINTS, (state[0], state[2]), (state[1], state[3]), msg=msg)
 
 
 def msg_to_state(msg: JointState) -> PlantState:
@@ -95,9 +100,10 @@ def msg_to_state(msg: JointState) -> PlantState:
     return PlantState(p[0], v[0], p[1], v[1])
 
 
-def accel_to_msg(acceleration_m_s2: float, stamp: Time) -> AccelStamped:
+def accel_to_msg(acceleration_m_s2: float, stamp: Time,
+                 msg: AccelStamped | None = None) -> AccelStamped:
     """A cart acceleration (m/s^2) as AccelStamped (accel.linear.x)."""
-    msg = AccelStamped()
+    msg = msg if msg is not None else AccelStamped()
     msg.header.stamp = stamp
     msg.accel.linear.x = float(acceleration_m_s2)
     return msg
@@ -111,10 +117,11 @@ def msg_to_accel(msg: AccelStamped) -> float:
     return value
 
 
-def stepper_to_msg(command: StepperCommand, stamp: Time) -> JointState:
+def stepper_to_msg(command: StepperCommand, stamp: Time,
+                   msg: JointState | None = None) -> JointState:
     """Stepper pulses as JointState: total microsteps, step rate (microsteps/s)."""
     return _joint_state(stamp, [STEPPER_JOINT], (float(command.total_microsteps),),
-                        (command.step_rate_hz,))
+                        (command.step_rate_hz,), msg=msg)
 
 
 def msg_to_stepper(msg: JointState) -> tuple[float, int]:

@@ -43,6 +43,6 @@
 
     estimator:
       estimator_type: kalman          # kalman | difference
-      cart_accel_noise_m_s2: 0.1
-      pendulum_accel_noise_rad_s2: 0.5
+      cart_accel_noise_m_s2: 0.02         # the stepper imposes the acceleration
+      pendulum_accel_noise_rad_s2: 0.1    # ~10 % of the terms near balance
       difference_cutoff_hz: 30.0

@@ -132,15 +132,22 @@ class StepperConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """State estimator from quantised encoder positions."""
+    """State estimator from quantised encoder positions.
+
+    Kalman tuning: the stepper imposes the applied acceleration, so the cart's
+    unmodelled acceleration is small (0.02 m/s^2, of the order of one microstep of
+    rounding per sample). The pendulum's is taken as about 10 % of the gravity and
+    input terms near balance (|theta| ~ 0.01 rad, |u| ~ 0.5 m/s^2): 0.1 rad/s^2,
+    room for a model error like the paper's nuts on the tip.
+    """
 
     estimator_type: str = _param('kalman', '', 'kalman: steady-state Kalman filter with '
                                  'the known acceleration input; difference: filtered '
                                  'finite differences', choices=('kalman', 'difference'))
-    cart_accel_noise_m_s2: float = _param(0.1, 'm/s^2', 'Kalman process noise: std of '
+    cart_accel_noise_m_s2: float = _param(0.02, 'm/s^2', 'Kalman process noise: std of '
                                           'unmodelled cart acceleration', low=0.0,
                                           low_open=True)
-    pendulum_accel_noise_rad_s2: float = _param(0.5, 'rad/s^2', 'Kalman process noise: '
+    pendulum_accel_noise_rad_s2: float = _param(0.1, 'rad/s^2', 'Kalman process noise: '
                                                 'std of unmodelled angular acceleration',
                                                 low=0.0, low_open=True)
     difference_cutoff_hz: float = _param(30.0, 'Hz', 'Low-pass cutoff of the '

@@ -40,7 +40,8 @@ class Controller(Protocol):
 
 
 def _check_state(state: PlantState) -> None:
-    if not all(math.isfinite(v) for v in state):
+    # A sum is finite only if every term is (NaN and inf propagate); one call, not four.
+    if not math.isfinite(state[0] + state[1] + state[2] + state[3]):
         raise MessageError(f'state estimate {tuple(state)} is not finite')
 
 

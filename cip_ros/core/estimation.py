@@ -84,8 +84,7 @@ def design_kalman(model: PhysicalParameters, tuning: EstimatorConfig,
 
 
 def _check(measured: JointPositions, acceleration_m_s2: float) -> None:
-    if not (math.isfinite(measured[0]) and math.isfinite(measured[1])
-            and math.isfinite(acceleration_m_s2)):
+    if not math.isfinite(measured[0] + measured[1] + acceleration_m_s2):
         raise MessageError(f'estimator input {tuple(measured)}, {acceleration_m_s2!r} '
                            f'is not finite')
 
@@ -112,13 +111,18 @@ class KalmanEstimator:
         if x is None:
             self._x = (measured[0], 0.0, measured[1], 0.0)
             return PlantState(*self._x)
-        a, b, m, u = self._a, self._b, self._m, acceleration_m_s2
-        p = [a[i][0] * x[0] + a[i][1] * x[1] + a[i][2] * x[2] + a[i][3] * x[3] + b[i] * u
-             for i in range(4)]
-        e0 = measured[0] - p[0]
-        e1 = measured[1] - p[2]
-        new = (p[0] + m[0][0] * e0 + m[0][1] * e1, p[1] + m[1][0] * e0 + m[1][1] * e1,
-               p[2] + m[2][0] * e0 + m[2][1] * e1, p[3] + m[3][0] * e0 + m[3][1] * e1)
+        a0, a1, a2, a3 = self._a
+        b, m, u = self._b, self._m, acceleration_m_s2
+        x0, x1, x2, x3 = x
+        # Prediction A x + B u, written out: this runs at 1 kHz in pure Python.
+        p0 = a0[0] * x0 + a0[1] * x1 + a0[2] * x2 + a0[3] * x3 + b[0] * u
+        p1 = a1[0] * x0 + a1[1] * x1 + a1[2] * x2 + a1[3] * x3 + b[1] * u
+        p2 = a2[0] * x0 + a2[1] * x1 + a2[2] * x2 + a2[3] * x3 + b[2] * u
+        p3 = a3[0] * x0 + a3[1] * x1 + a3[2] * x2 + a3[3] * x3 + b[3] * u
+        e0 = measured[0] - p0
+        e1 = measured[1] - p2
+        new = (p0 + m[0][0] * e0 + m[0][1] * e1, p1 + m[1][0] * e0 + m[1][1] * e1,
+               p2 + m[2][0] * e0 + m[2][1] * e1, p3 + m[3][0] * e0 + m[3][1] * e1)
         self._x = new
         return PlantState(*new)
 

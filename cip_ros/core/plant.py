@@ -64,6 +64,7 @@ class CartPendulumPlant:
         if not all(math.isfinite(v) for v in initial):
             raise ConfigError(f'initial state {tuple(initial)} is not finite')
         self.coeffs = PendulumCoefficients.from_physical(params)
+        self._input_1_m = self.coeffs.input_1_m
         self.m_per_microstep = 1.0 / stepper.microsteps_per_m
         self.dt_s = dt_s
         self.sample = 0
@@ -89,11 +90,11 @@ class CartPendulumPlant:
             raise MessageError(f'step rate {step_rate_hz!r} Hz is not finite')
         theta, rate = self._theta
         velocity = step_rate_hz * self.m_per_microstep
-        rate -= self.coeffs.input_1_m * math.cos(theta) * (velocity - self._stepper_velocity_m_s)
+        rate -= self._input_1_m * math.cos(theta) * (velocity - self._stepper_velocity_m_s)
         self._stepper_velocity_m_s = velocity
         # The cart coasts within the sample; only the pendulum half of the state matters.
-        x = rk4_step(self.time_s, (0.0, 0.0, theta, rate), self.dt_s, 0.0, 0.0, 0.0,
-                     self.coeffs)
+        x = rk4_step(self.sample * self.dt_s, (0.0, 0.0, theta, rate), self.dt_s, 0.0, 0.0,
+                     0.0, self.coeffs)
         self._theta = (x[2], x[3])
         self.total_microsteps = int(total_microsteps)
         self.sample += 1

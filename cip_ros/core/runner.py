@@ -119,7 +119,8 @@ def run_closed_loop(config: Config, scenario: Scenario, *, sensors: str = 'encod
     controller, stepper, disturbance = stages.controller, stages.stepper, stages.disturbance
     ideal = sensors == 'ideal'
     rows: list[tuple[float, ...]] = []
-    flags: list[tuple[bool, bool]] = []
+    append = rows.append
+    read, to_positions, update = encoders.read, encoders.to_positions, estimator.update
     applied = 0.0
     fell_at: float | None = None
     for _ in range(n):
@@ -127,27 +128,26 @@ def run_closed_loop(config: Config, scenario: Scenario, *, sensors: str = 'encod
         if ideal:
             est = true
         else:
-            est = estimator.update(encoders.to_positions(encoders.read(true)), applied)
+            est = update(to_positions(read(true)), applied)
         cmd = controller.step(est)
         t = plant.time_s
         d = disturbance(t)
         out = stepper.command(cmd.acceleration_m_s2, d)
-        rows.append((t, *true, *est, cmd.acceleration_m_s2, out.applied_acceleration_m_s2,
-                     out.step_rate_hz, d, cmd.sliding_variable))
-        flags.append((out.acceleration_limited, out.rate_limited))
+        append((t, *true, *est, cmd.acceleration_m_s2, out.applied_acceleration_m_s2,
+                out.step_rate_hz, d, cmd.sliding_variable, out.acceleration_limited,
+                out.rate_limited))
         if abs(true[2]) > FALL_THRESHOLD_RAD:
             fell_at = t
             _LOG.warning('pendulum fell at t = %.3f s (|theta| = %.3f rad)', t, abs(true[2]))
             break
         plant.advance(out.step_rate_hz, out.total_microsteps)
         applied = out.applied_acceleration_m_s2
-    data = np.array(rows)
-    flag_arr = np.array(flags, dtype=bool)
+    data = np.array(rows, dtype=float)
     tuning = config.controller
     return Trajectory(scenario.name, tuning.controller_type, sensors, tuning.alpha,
                       data[:, 0], data[:, 1:5], data[:, 5:9], data[:, 9], data[:, 10],
-                      data[:, 11], data[:, 12], data[:, 13], flag_arr[:, 0], flag_arr[:, 1],
-                      fell_at)
+                      data[:, 11], data[:, 12], data[:, 13], data[:, 14] != 0.0,
+                      data[:, 15] != 0.0, fell_at)
 
 
 def with_controller(config: Config, controller_type: str | None = None,

@@ -27,6 +27,9 @@ class StepperDriver:
         if not dt_s > 0.0:
             raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
         self.config = config
+        self._a_max = config.max_acceleration_m_s2
+        self._v_max = config.max_velocity_m_s
+        self._microsteps_per_m = config.microsteps_per_m
         self.dt_s = dt_s
         self.velocity_m_s = 0.0
         self._exact_microsteps = 0.0
@@ -36,7 +39,7 @@ class StepperDriver:
                rate_limited: bool) -> StepperCommand:
         applied = (velocity_m_s - self.velocity_m_s) / self.dt_s
         self.velocity_m_s = velocity_m_s
-        rate_hz = velocity_m_s * self.config.microsteps_per_m
+        rate_hz = velocity_m_s * self._microsteps_per_m
         self._exact_microsteps += rate_hz * self.dt_s
         self.total_microsteps = math.floor(self._exact_microsteps + 0.5)
         return StepperCommand(rate_hz, self.total_microsteps, applied, accel_limited,
@@ -48,13 +51,12 @@ class StepperDriver:
             raise MessageError(f'commanded acceleration {acceleration_m_s2!r} m/s^2 is not '
                                f'finite')
         wanted = acceleration_m_s2 + disturbance_m_s2
-        a_max = self.config.max_acceleration_m_s2
-        accel = min(max(wanted, -a_max), a_max)
-        v_max = self.config.max_velocity_m_s
+        a_max = self._a_max
+        accel = a_max if wanted > a_max else -a_max if wanted < -a_max else wanted
+        v_max = self._v_max
         velocity = self.velocity_m_s + accel * self.dt_s
-        limited_velocity = min(max(velocity, -v_max), v_max)
-        return self._issue(limited_velocity, accel != wanted,
-                           limited_velocity != velocity)
+        limited = v_max if velocity > v_max else -v_max if velocity < -v_max else velocity
+        return self._issue(limited, accel != wanted, limited != velocity)
 
     def stop(self) -> StepperCommand:
         """Ramp towards standstill at the acceleration limit for one sample."""

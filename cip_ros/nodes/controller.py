@@ -95,7 +95,8 @@ class ControllerNode(Node):
         self._last_state = state
         self._last_command = command.acceleration_m_s2
         self._last_stamp_ns = stamp_ns
-        self._last_msg = conv.accel_to_msg(command.acceleration_m_s2, msg.header.stamp)
+        self._last_msg = conv.accel_to_msg(command.acceleration_m_s2, msg.header.stamp,
+                                           self._last_msg)
         self.pub.publish(self._last_msg)
 
 

@@ -35,12 +35,14 @@ class EncoderDriver(Node):
         self.params = NodeParameters(self, ('encoder',), LOCAL)
         self.encoders = Encoders(self.params.config.encoder)
         self.rejected_messages = 0
+        self._msg: JointState | None = None
         self.pub = self.create_publisher(JointState, JOINT_POSITIONS.name, LOOP_PUBLISHER_QOS)
         self.source = open_source(self.params.values['source'], self, self._on_counts,
                                   self._on_reject)
 
     def _on_counts(self, stamp: Time, counts: EncoderCounts) -> None:
-        self.pub.publish(conv.positions_to_msg(self.encoders.to_positions(counts), stamp))
+        self._msg = conv.positions_to_msg(self.encoders.to_positions(counts), stamp, self._msg)
+        self.pub.publish(self._msg)
 
     def _on_reject(self, err: MessageError) -> None:
         self.rejected_messages += 1

@@ -81,6 +81,8 @@ class PlantSim(Node):
         self._stamp_ns = 0
         self._sent_at_ns = 0
         self._started = False
+        self._truth_msg: JointState | None = None
+        self._counts_msg: JointState | None = None
 
         self.counts_pub = self.create_publisher(JointState, ENCODER_COUNTS.name,
                                                 LOOP_PUBLISHER_QOS)
@@ -114,8 +116,11 @@ class PlantSim(Node):
         state = self.plant.state
         if self.mode == 'lockstep':
             self.clock_pub.publish(Clock(clock=stamp))
-        self.truth_pub.publish(conv.state_to_msg(state, stamp))
-        self.counts_pub.publish(conv.counts_to_msg(self.encoders.read(state), stamp))
+        self._truth_msg = conv.state_to_msg(state, stamp, self._truth_msg)
+        self._counts_msg = conv.counts_to_msg(self.encoders.read(state), stamp,
+                                              self._counts_msg)
+        self.truth_pub.publish(self._truth_msg)
+        self.counts_pub.publish(self._counts_msg)
         self._sent_at_ns = STEADY_CLOCK.now().nanoseconds
 
     def _done(self) -> bool:

@@ -115,7 +115,7 @@ class StateEstimator(Node):
         first = self._last_stamp_ns < 0
         state = self.estimator.update(positions, 0.0 if first else self._applied[1])
         self._last_stamp_ns = conv.stamp_to_ns(stamp)
-        self._last_msg = conv.state_to_msg(state, stamp)
+        self._last_msg = conv.state_to_msg(state, stamp, self._last_msg)
         self.pub.publish(self._last_msg)
 
 

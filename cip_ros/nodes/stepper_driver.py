@@ -108,8 +108,10 @@ class StepperDriverNode(Node):
                 f'{self.driver.velocity_m_s:.3f} m/s', throttle_duration_sec=1.0)
         stamp = msg.header.stamp
         self._last_stamp_ns = stamp_ns
-        self._last_msgs = (conv.accel_to_msg(out.applied_acceleration_m_s2, stamp),
-                           conv.accel_to_msg(d, stamp), conv.stepper_to_msg(out, stamp))
+        reuse = self._last_msgs or (None, None, None)
+        self._last_msgs = (conv.accel_to_msg(out.applied_acceleration_m_s2, stamp, reuse[0]),
+                           conv.accel_to_msg(d, stamp, reuse[1]),
+                           conv.stepper_to_msg(out, stamp, reuse[2]))
         self._publish(self._last_msgs)
 
 

@@ -1,0 +1,160 @@
+"""Speed and timing of the node graph; prints every run's figures and the medians.
+
+    .venv/bin/python benchmarks/bench_graph.py [--runs 3] [--seconds 10]
+
+1. lock-step, composed (sim_graph layout): the 50 s stabilisation scenario; speed
+   factor = simulated time / wall time from the first sample to the last.
+2. real time, composed: commands applied in time (fraction of 1 ms cycles),
+   end-to-end latency measured at the plant (encoder sample stamp -> stepper command
+   received), CPU cores used by the process during the run.
+3. real time, five processes (as ``ros2 run`` starts them): the same figures, CPU
+   summed over the five processes.
+Each run uses its own ROS_DOMAIN_ID.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+import re
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+from cip_ros.nodes.common import percentile, spin_nodes
+from cip_ros.nodes.plant_sim import PlantSim
+from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
+LOOP = ('encoder_driver', 'state_estimator', 'controller', 'stepper_driver')
+
+
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
+    """One in-process run; figures from the plant node itself."""
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    marks: dict[str, float] = {}
+    holder: list[PlantSim] = []
+    factories = graph_factories()
+    make_plant = factories[0]
+
+    def plant() -> PlantSim:
+        node = make_plant()
+        assert isinstance(node, PlantSim)
+        holder.append(node)
+        publish = node._publish_sample
+
+        def first_publish() -> None:
+            if 'start' not in marks:
+                marks['start'], marks['cpu0'] = time.perf_counter(), _cpu_s()
+            publish()
+        node._publish_sample = first_publish  # type: ignore[method-assign]
+        node.finished.add_done_callback(
+            lambda _: marks.update(end=time.perf_counter(), cpu1=_cpu_s()))
+        return node
+
+    factories[0] = plant
+    code = spin_nodes(factories, ['--ros-args', '--params-file', PARAMS,
+                                  '-p', f'mode:={mode}', '-p', f'duration_s:={seconds}'],
+                      until=plant_finished)
+    assert code == 0
+    node = holder[0]
+    wall = marks['end'] - marks['start']
+    stats = node.cycle_statistics()
+    lat = [v * 1e-6 for v in node.latencies_ns]
+    return {'wall_s': wall, 'speed_x': seconds / wall, 'applied': stats['applied_fraction'],
+            'latency_median_ms': statistics.median(lat) if lat else float('nan'),
+            'latency_p99_ms': percentile(lat, 99.0),
+            'cpu_cores': (marks['cpu1'] - marks['cpu0']) / wall}
+
+
+def _proc_cpu_s(pids: list[int]) -> float:
+    total = 0.0
+    tick = os.sysconf('SC_CLK_TCK')
+    for pid in pids:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
+def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float]:
+    """Five processes in real time; figures from the plant's closing log line."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
+    bindir = Path(sys.executable).parent
+    common = ['--ros-args', '--params-file', PARAMS]
+    procs = [subprocess.Popen([str(bindir / exe), *common], env=env,
+                              stdout=(logdir / f'{exe}.log').open('wb'),
+                              stderr=subprocess.STDOUT) for exe in LOOP]
+    plant_log = logdir / 'plant_sim.log'
+    plant = subprocess.Popen([str(bindir / 'plant_sim'), *common, '-p', 'mode:=realtime',
+                              '-p', f'duration_s:={seconds}'], env=env,
+                             stdout=plant_log.open('wb'), stderr=subprocess.STDOUT)
+    pids = [p.pid for p in (*procs, plant)]
+    # Measure CPU over the middle of the run (after start-up and discovery).
+    while 'realtime plant' not in plant_log.read_text() and plant.poll() is None:
+        time.sleep(0.05)
+    time.sleep(min(3.0, seconds / 3))
+    cpu0, t0 = _proc_cpu_s(pids), time.perf_counter()
+    time.sleep(seconds / 3)
+    cpu1, t1 = _proc_cpu_s(pids), time.perf_counter()
+    plant.wait(timeout=seconds + 60)
+    for p in procs:
+        p.send_signal(2)
+    for p in procs:
+        p.wait(timeout=20)
+    text = plant_log.read_text()
+    m = re.search(r'(\d+) commands applied, (\d+) missed', text)
+    lat = re.search(r'end-to-end latency median ([\d.]+) ms, p99 ([\d.]+) ms', text)
+    assert m is not None, text
+    applied, missed = int(m.group(1)), int(m.group(2))
+    return {'applied': applied / (applied + missed),
+            'latency_median_ms': float(lat.group(1)) if lat else float('nan'),
+            'latency_p99_ms': float(lat.group(2)) if lat else float('nan'),
+            'cpu_cores': (cpu1 - cpu0) / (t1 - t0)}
+
+
+def _print(title: str, rows: list[dict[str, float]]) -> None:
+    print(title)
+    for key in rows[0]:
+        values = [r[key] for r in rows]
+        shown = ', '.join(f'{v:.4g}' for v in values)
+        print(f'  {key}: {shown}; median {statistics.median(values):.4g}')
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--runs', type=int, default=3)
+    parser.add_argument('--seconds', type=float, default=10.0,
+                        help='length of each real-time run (s)')
+    parser.add_argument('--only', choices=('lockstep', 'composed', 'five'), action='append')
+    args = parser.parse_args()
+    only = set(args.only or ('lockstep', 'composed', 'five'))
+    domain = 60 + os.getpid() % 30
+    logdir = Path('/tmp') / f'cip_bench_{os.getpid()}'
+    logdir.mkdir(exist_ok=True)
+    if 'lockstep' in only:
+        rows = [composed('lockstep', 50.0, domain + i) for i in range(args.runs)]
+        _print('lock-step, composed, 50 s stabilisation (target speed_x >= 3)',
+               [{k: r[k] for k in ('wall_s', 'speed_x', 'cpu_cores')} for r in rows])
+    if 'composed' in only:
+        rows = [composed('realtime', args.seconds, domain + 10 + i) for i in range(args.runs)]
+        _print(f'real time, composed, {args.seconds:g} s (targets: applied >= 0.995, '
+               'latency median <= 0.5 ms, p99 <= 1 ms, cpu_cores <= 0.6)',
+               [{k: r[k] for k in ('applied', 'latency_median_ms', 'latency_p99_ms',
+                                   'cpu_cores')} for r in rows])
+    if 'five' in only:
+        rows = [five_processes(args.seconds, domain + 20 + i, logdir) for i in range(args.runs)]
+        _print(f'real time, five processes, {args.seconds:g} s (targets: applied >= 0.98, '
+               'latency p99 <= 3 ms)', rows)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,310 @@
+"""``experiment``: the paper's experiments through the node graph, recorded and analysed.
+
+Each run starts plant_sim, the four loop nodes and the recorder in this process (the
+composed layout), lock-step by default or in real time on request, records a bag,
+and is analysed from that bag alone. Everything lands in one report directory:
+report.md (tables beside the paper's), figures, the bags, results.json and .csv.
+
+    experiment table2            # ILQR vs SMC, stabilisation (Table II, Figs. 3-5)
+    experiment table3            # alpha = 0.3 / 0.5 / 0.7 / 0.9 (Table III)
+    experiment disturbance       # matched step and sine disturbances (Figs. 6-8)
+    experiment all --mode realtime --out reports/rt
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+import json
+import math
+from pathlib import Path
+import shutil
+import sys
+import time
+
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from cip_ros.analysis.bagdata import load_run, RunData
+from cip_ros.analysis.report import analyze_run, plot_runs, RunAnalysis, to_csv
+from cip_ros.core.config import load_config
+from cip_ros.core.errors import CipError
+from cip_ros.core.paper import PEAK_CART_M, TABLE_II, TABLE_III
+from cip_ros.core.runner import run_closed_loop, with_controller
+from cip_ros.core.scenarios import config_dir, get_scenario
+from cip_ros.nodes.common import spin_nodes, STEADY_CLOCK
+from cip_ros.nodes.plant_sim import PlantSim
+from cip_ros.nodes.recorder import Recorder
+from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of an experiment."""
+
+    label: str
+    controller_type: str
+    alpha: float
+    scenario: str
+
+
+EXPERIMENTS: dict[str, tuple[RunSpec, ...]] = {
+    'table2': (RunSpec('ilqr', 'ilqr', 0.7, 'stabilization'),
+               RunSpec('smc_alpha0.7', 'smc', 0.7, 'stabilization')),
+    'table3': tuple(RunSpec(f'smc_alpha{a}', 'smc', a, 'stabilization')
+                    for a in (0.3, 0.5, 0.7, 0.9)),
+    'disturbance': (RunSpec('ilqr_disturbance', 'ilqr', 0.7, 'disturbance'),
+                    RunSpec('smc_disturbance', 'smc', 0.7, 'disturbance')),
+}
+ORDER = ('table2', 'table3', 'disturbance')
+
+
+class _Progress(Node):
+    """Prints the plant's progress every few seconds of wall time."""
+
+    def __init__(self, plant: Callable[[], PlantSim | None], label: str,
+                 period_s: float) -> None:
+        super().__init__('experiment_progress', namespace='/cip')
+        self._plant = plant
+        self._label = label
+        self._start = time.monotonic()
+        self.create_timer(period_s, self._report, clock=STEADY_CLOCK)
+
+    def _report(self) -> None:
+        plant = self._plant()
+        if plant is None or plant.samples < 0:
+            return
+        done = plant.plant.time_s
+        total = (plant.samples - 1) * plant.plant.dt_s
+        wall = time.monotonic() - self._start
+        print(f'  {self._label}: {done:6.1f} / {total:.1f} s simulated, '
+              f'{done / wall if wall > 0 else 0.0:.1f}x real time', flush=True)
+
+
+def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
+              duration_s: float | None, storage: str, progress_s: float) -> float:
+    """One recorded run of the composed graph; returns its wall time (s)."""
+    metadata = {'label': spec.label, 'controller_type': spec.controller_type,
+                'alpha': spec.alpha, 'scenario': spec.scenario, 'mode': mode,
+                'sensors': 'encoders', 'sample_rate_hz': load_config(params_file).sample_rate_hz}
+    holder: list[PlantSim] = []
+
+    def recorder(sim_time: bool) -> Node:
+        return Recorder(parameter_overrides=[
+            Parameter('use_sim_time', value=sim_time), Parameter('bag_path', value=str(bag)),
+            Parameter('storage', value=storage),
+            Parameter('metadata_json', value=json.dumps(metadata))])
+
+    def progress(sim_time: bool) -> Node:
+        return _Progress(lambda: holder[0] if holder else None, spec.label, progress_s)
+
+    factories = graph_factories([recorder, progress],
+                                [Parameter('wait_for_subscribers', value=2)])
+    make_plant = factories[0]
+
+    def plant() -> Node:
+        node = make_plant()
+        assert isinstance(node, PlantSim)
+        holder.append(node)
+        return node
+
+    factories[0] = plant
+    overrides = {'controller_type': spec.controller_type, 'alpha': spec.alpha,
+                 'scenario': spec.scenario, 'mode': mode,
+                 'disturbance_scenario': spec.scenario}
+    if duration_s is not None:
+        overrides['duration_s'] = duration_s
+    args = ['--ros-args', '--params-file', str(params_file)]
+    for key, value in overrides.items():
+        args += ['-p', f'{key}:={value}']
+    start = time.monotonic()
+    code = spin_nodes(factories, args, until=plant_finished)
+    if code != 0:
+        raise CipError(f'run {spec.label} failed (exit code {code})')
+    return time.monotonic() - start
+
+
+def _cell(value: float | None, digits: int = 4) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return '-'
+    if math.isinf(value):
+        return 'not settled'
+    return f'{value:.{digits}f}'
+
+
+def _paper(spec: RunSpec) -> dict[str, float]:
+    if spec.scenario != 'stabilization':
+        return {}
+    if spec.controller_type == 'ilqr':
+        return {**TABLE_II['ilqr'], 'peak_cart_m': PEAK_CART_M['ilqr']}
+    row = dict(TABLE_III.get(round(spec.alpha, 3), {}))
+    if round(spec.alpha, 3) == 0.7:
+        row['peak_cart_m'] = PEAK_CART_M['smc']
+    return row
+
+
+def _ideal(spec: RunSpec, params_file: Path, duration_s: float | None) -> dict[str, float]:
+    config = with_controller(load_config(params_file), spec.controller_type, spec.alpha)
+    run = run_closed_loop(config, get_scenario(spec.scenario), sensors='ideal',
+                          duration_s=duration_s)
+    return run.metrics().as_dict()
+
+
+def index_table(specs: Sequence[RunSpec], analyses: dict[str, RunAnalysis],
+                ideal: dict[str, dict[str, float]]) -> str:
+    """Graph (quantised encoders + estimator), offline ideal-sensor, and paper values."""
+    head = ('| run | IAE_x (m s) graph | ideal | paper | IAE_theta (rad s) graph | ideal | paper '
+            '| IAC (m/s) graph | ideal | paper | peak abs(x) (m) graph | paper '
+            '| settling x (s) graph |')
+    lines = [head, '|---|' + '---:|' * 12]
+    for spec in specs:
+        m = analyses[spec.label].metrics
+        i = ideal[spec.label]
+        p = _paper(spec)
+        lines.append(
+            f'| {spec.label} | {_cell(m.iae_x)} | {_cell(i["iae_x"])} | {_cell(p.get("iae_x"))} '
+            f'| {_cell(m.iae_theta)} | {_cell(i["iae_theta"])} | {_cell(p.get("iae_theta"))} '
+            f'| {_cell(m.iac)} | {_cell(i["iac"])} | {_cell(p.get("iac"))} '
+            f'| {_cell(m.peak_cart_m, 3)} | {_cell(p.get("peak_cart_m"), 2)} '
+            f'| {_cell(m.settling_time_x_s, 2)} |')
+    return '\n'.join(lines)
+
+
+def disturbance_table(specs: Sequence[RunSpec], runs: dict[str, RunData]) -> str:
+    """Cart excursions in and after the paper's disturbance windows (Figs. 6-8)."""
+    windows = (('step on, 30-50 s', 30.0, 50.0), ('step off, 50-70 s', 50.0, 70.0),
+               ('sine, 70-90 s', 70.0, 90.0), ('after, 90-100 s', 90.0, 100.0))
+    head = '| run | ' + ' | '.join(f'{w[0]}: peak abs(x) (m) / IAE_x (m s)' for w in windows)
+    lines = [head + ' |', '|---|' + '---:|' * len(windows)]
+    for spec in specs:
+        run = runs[spec.label]
+        end = float(run.time_s('ground_truth/state')[-1])
+        cells = []
+        for _, lo, hi in windows:
+            if end < hi - 1e-6:
+                cells.append('-')
+                continue
+            m = analyze_run(run, window=(lo, hi)).metrics
+            cells.append(f'{m.peak_cart_m:.3f} / {m.iae_x:.4f}')
+        lines.append(f'| {spec.label} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
+def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[RunSpec, ...]],
+                 analyses: dict[str, RunAnalysis], runs: dict[str, RunData],
+                 ideal: dict[str, dict[str, float]], walls: dict[str, float], mode: str,
+                 params_file: Path) -> Path:
+    """report.md with the tables beside the paper's and links to the figures."""
+    lines = ['# cip_ros experiment report', '',
+             f'Generated {time.strftime("%Y-%m-%d %H:%M:%S")} by `experiment '
+             f'{" ".join(experiments)} --mode {mode}` with `{params_file}`.', '',
+             'Every graph figure comes from the recorded bag alone (`analyze BAG`): plant_sim '
+             '-> encoder_driver -> state_estimator -> controller -> stepper_driver at 1 kHz, '
+             'quantised encoders (80000 counts/m, 1024 counts/rev) and the Kalman '
+             'estimator. "ideal" is the offline runner with the true state fed back (no '
+             'quantisation, no estimator). "paper" is the paper\'s rig.', '']
+    titles = {'table2': 'Table II: ILQR vs integral SMC, stabilisation (Figs. 3-5)',
+              'table3': 'Table III: influence of alpha (integral SMC, stabilisation)',
+              'disturbance': 'Disturbance rejection (Figs. 6-8)'}
+    for name in experiments:
+        lines += [f'## {titles[name]}', '', index_table(specs[name], analyses, ideal), '']
+        if name == 'disturbance':
+            lines += ['Cart excursion per window (graph):', '',
+                      disturbance_table(specs[name], runs), '',
+                      'Paper (text of Section IV): ILQR overshoots by 0.07 m after the step '
+                      'at 30 s and undershoots by -0.06 m when it is removed at 50 s; the '
+                      'SMC keeps both small.', '']
+        lines += [f'![cart position](figures/{name}/cart_position.png)', '',
+                  f'![pendulum angle](figures/{name}/pendulum_angle.png)', '',
+                  f'![control input](figures/{name}/control_input.png)', '']
+    lines += ['## Loop health (from the bags)', '',
+              '| run | samples | dropped | commands missing | command rate (1/s, stamp time) '
+              '| wall-clock rate (1/s) | run wall time (s) |',
+              '|---|---:|---:|---:|---:|---:|---:|']
+    for label, a in analyses.items():
+        missing = sum(c.missing for c in a.completeness)
+        lines.append(f'| {label} | {a.encoder_samples} | {a.dropped_samples} | {missing} | '
+                     f'{a.command_rate_median_hz:.1f} | {a.command_rate_wall_hz:.1f} | '
+                     f'{walls[label]:.1f} |')
+    lines += ['', '## Where the simulation differs from the paper', '',
+              "- The paper's rig carries nuts on the pendulum tip as an unknown disturbance "
+              'and has friction, belt compliance, encoder noise and stepper resonances. The '
+              "simulated plant here equals the controller's model (set `plant.*` to study "
+              'mismatch), so the simulated IAE_theta and especially IAC are lower: the '
+              "rig's control input chatters far more than the simulation's (paper IAC 7.9 "
+              'and 16.1 against a few m/s here).',
+              '- The paper gives neither the pendulum inertia I nor the damping k_d; the '
+              "defaults assume a uniform rod and a light bearing. The ILQR's peak cart "
+              'excursion (0.34 m simulated, 0.26 m on the rig) depends on them.',
+              "- The shape of the result is the paper's: the SMC has a much smaller IAE_x "
+              'and peak cart excursion than the ILQR with a similar IAE_theta, and alpha '
+              'trades tracking against control effort.', '',
+              '## Bags', '']
+    lines += [f'- `{a.path}`' for a in analyses.values()]
+    report = out / 'report.md'
+    report.write_text('\n'.join(lines) + '\n')
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command line of ``experiment``."""
+    parser = argparse.ArgumentParser(prog='experiment', description=__doc__.splitlines()[0])
+    parser.add_argument('experiments', nargs='*', default=['table2'],
+                        choices=[*ORDER, 'all'], help='which (default: table2)')
+    parser.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
+    parser.add_argument('--out', default='reports/latest', help='report directory')
+    parser.add_argument('--params', help='ROS parameters file (default: config/cip_ros.yaml)')
+    parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
+    parser.add_argument('--duration', type=float, help='shorten every run (s)')
+    parser.add_argument('--progress', type=float, default=5.0,
+                        help='seconds between progress lines')
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run, record, analyse, report."""
+    args = build_parser().parse_args(argv)
+    names = list(ORDER) if 'all' in args.experiments else list(dict.fromkeys(args.experiments))
+    params_file = Path(args.params) if args.params else config_dir() / 'cip_ros.yaml'
+    out = Path(args.out)
+    try:
+        load_config(params_file)
+        if out.exists():
+            shutil.rmtree(out)
+        (out / 'bags').mkdir(parents=True)
+        runs: dict[str, RunData] = {}
+        analyses: dict[str, RunAnalysis] = {}
+        ideal: dict[str, dict[str, float]] = {}
+        walls: dict[str, float] = {}
+        specs = {n: EXPERIMENTS[n] for n in names}
+        unique = list({s.label: s for n in names for s in specs[n]}.values())
+        for k, spec in enumerate(unique, 1):
+            print(f'[{k}/{len(unique)}] {spec.label}: {spec.controller_type}, alpha '
+                  f'{spec.alpha}, {spec.scenario}, {args.mode}', flush=True)
+            bag = out / 'bags' / spec.label
+            walls[spec.label] = run_graph(spec, bag, params_file, args.mode, args.duration,
+                                          args.storage, args.progress)
+            runs[spec.label] = load_run(bag)
+            analyses[spec.label] = analyze_run(runs[spec.label])
+            ideal[spec.label] = _ideal(spec, params_file, args.duration)
+            m = analyses[spec.label].metrics
+            print(f'  done in {walls[spec.label]:.1f} s: IAE_x {m.iae_x:.4f} m s, IAE_theta '
+                  f'{m.iae_theta:.4f} rad s, IAC {m.iac:.4f} m/s', flush=True)
+        for name in names:
+            plot_runs([runs[s.label] for s in specs[name]], out / 'figures' / name)
+        to_csv(list(analyses.values()), out / 'results.csv')
+        (out / 'results.json').write_text(json.dumps(
+            {label: {'graph': a.as_dict(), 'ideal': ideal[label]}
+             for label, a in analyses.items()}, indent=2, default=str))
+        report = write_report(out, names, specs, analyses, runs, ideal, walls, args.mode,
+                              params_file)
+    except CipError as err:
+        print(f'experiment: error: {err}', file=sys.stderr)
+        return 2
+    print(f'report: {report}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

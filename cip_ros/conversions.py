@@ -5,6 +5,9 @@ optional message to fill in place (a node reuses one per topic: building a messa
 costs several times more than filling one, at 1 kHz on every hop). Readers validate
 what they receive (joint names, array lengths, finite values) and raise
 MessageError with the reason, so a node can reject and count a bad sample.
+
+Besides the loop messages it builds the /diagnostics array from the nodes' health
+reports, reads the simulated pendulum push, and fills std_srvs/Trigger responses.
 """
 
 from __future__ import annotations
@@ -13,11 +16,15 @@ from collections.abc import Sequence
 import math
 
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
 
 from cip_ros.core.errors import MessageError
 from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
+from cip_ros.core.safety import Health, HealthReport
 from cip_ros.topics import (
     CART_ENCODER,
     CART_JOINT,
@@ -131,3 +138,53 @@ def msg_to_stepper(msg: JointState) -> tuple[float, int]:
     if position[0] != round(position[0]):
         raise MessageError(f'stepper total {position[0]} is not a whole number of microsteps')
     return rate[0], int(position[0])
+
+
+def health_to_msg(reports: Sequence[HealthReport], stamp: Time) -> DiagnosticArray:
+    """Health reports as one diagnostic_msgs/DiagnosticArray (values as strings)."""
+    msg = DiagnosticArray()
+    msg.header.stamp = stamp
+    for report in reports:
+        status = DiagnosticStatus(name=report.name, message=report.message,
+                                  hardware_id=report.hardware_id)
+        status.level = bytes([int(report.level)])
+        status.values = [KeyValue(key=k, value=v) for k, v in report.values]
+        msg.status.append(status)
+    return msg
+
+
+def msg_to_health(msg: DiagnosticArray) -> list[HealthReport]:
+    """DiagnosticArray to health reports; an unknown level is a MessageError."""
+    reports = []
+    for status in msg.status:
+        raw = status.level
+        level = raw[0] if isinstance(raw, (bytes, bytearray)) else int(raw)
+        try:
+            health = Health(level)
+        except ValueError as err:
+            raise MessageError(f'diagnostic status {status.name!r}: level {level} is not one '
+                               f'of {[int(h) for h in Health]}') from err
+        reports.append(HealthReport(str(status.name), health, str(status.message),
+                                    str(status.hardware_id),
+                                    tuple((str(kv.key), str(kv.value)) for kv in status.values)))
+    return reports
+
+
+def push_to_msg(rate_change_rad_s: float) -> Float64:
+    """A simulated push on the pendulum: the change of theta_dot (rad/s)."""
+    return Float64(data=float(rate_change_rad_s))
+
+
+def msg_to_push(msg: Float64) -> float:
+    """Float64 push to the change of theta_dot (rad/s); must be finite."""
+    value = float(msg.data)
+    if not math.isfinite(value):
+        raise MessageError(f'push {value!r} rad/s is not finite')
+    return value
+
+
+def fill_trigger(response: Trigger.Response, success: bool, message: str) -> Trigger.Response:
+    """Fill a std_srvs/Trigger response."""
+    response.success = bool(success)
+    response.message = message
+    return response

@@ -16,6 +16,8 @@ JOINT_STATE = 'sensor_msgs/msg/JointState'
 ACCEL_STAMPED = 'geometry_msgs/msg/AccelStamped'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
+FLOAT64 = 'std_msgs/msg/Float64'
+TRIGGER = 'std_srvs/srv/Trigger'
 
 CART_JOINT = 'cart'
 PENDULUM_JOINT = 'pendulum'
@@ -61,11 +63,39 @@ TRUE_STATE = Topic(
     'ground_truth/state', JOINT_STATE, 'plant_sim', 'analysis',
     'true state: name [cart, pendulum], position [m, rad], velocity [m/s, rad/s]')
 
+DIAGNOSTICS = Topic(
+    '/diagnostics', DIAGNOSTIC_ARRAY, 'every node, each diagnostics_period_s and at once on a '
+    'trip or a watchdog stop', 'recorder, monitoring',
+    'one DiagnosticStatus per node (name = the node\'s full name): loop rate, latency, '
+    'rejected and dropped counts, armed / tripped / watchdog state (README "Safety")')
+PUSH = Topic(
+    'push', FLOAT64, 'a test or an operator', 'plant_sim',
+    'simulation only: a push on the pendulum, data = change of theta_dot (rad/s), applied '
+    'before the next sample')
+
 LOOP_TOPICS = (ENCODER_COUNTS, JOINT_POSITIONS, STATE_ESTIMATE, COMMAND, STEPPER_COMMAND,
                APPLIED_ACCELERATION, DISTURBANCE, TRUE_STATE)
 """Every per-sample topic, in loop order (recorded at the sample rate)."""
 
 
-def resolve(topic: Topic, namespace: str = NAMESPACE) -> str:
-    """Absolute topic name in ``namespace``."""
+class Service(NamedTuple):
+    """One service of the graph (names relative to the node namespace)."""
+
+    name: str
+    srvtype: str
+    server: str
+    content: str
+
+
+ARM = Service('controller/arm', TRIGGER, 'controller',
+              'arm the controller; succeeds only from a safe state (upright, slow pendulum, '
+              'slow cart inside the rail, fresh state estimate), otherwise says why not')
+DISARM = Service('controller/disarm', TRIGGER, 'controller',
+                 'disarm the controller: it stops commanding and the stepper ramps to a stop')
+
+
+def resolve(topic: Topic | Service, namespace: str = NAMESPACE) -> str:
+    """Absolute topic or service name in ``namespace`` (absolute names stay as they are)."""
+    if topic.name.startswith('/'):
+        return topic.name
     return f'{namespace.rstrip("/")}/{topic.name}'

@@ -3,7 +3,9 @@
 Parameters come from the core's configuration specs, so each limit is written once
 (cip_ros.core.config). The set-parameters callback is registered before anything is
 declared, so ``--params-file`` and ``-p`` overrides are checked the same way as
-runtime changes; a rejected runtime change keeps the old value running.
+runtime changes; a rejected runtime change keeps the old value running. Parameters a
+node cannot apply while it runs (the sample rate, the hardware) are read-only after
+start, so a change is refused with a reason rather than accepted and ignored.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def spec(name: str, default: Any, units: str, description: str, *,
                          choices, None)
 
 
-def _descriptor(s: ParameterSpec) -> ParameterDescriptor:
+def _descriptor(s: ParameterSpec, read_only: bool = False) -> ParameterDescriptor:
     limits = []
     if s.low is not None:
         limits.append(f'{">" if s.low_open else ">="} {s.low:g}')
@@ -67,9 +69,11 @@ def _descriptor(s: ParameterSpec) -> ParameterDescriptor:
         limits.append('one of ' + ', '.join(s.choices))
     if s.length:
         limits.append(f'{s.length} entries')
+    if read_only:
+        limits.append('read-only at runtime')
     units = f' [{s.units}]' if s.units else ''
     d = ParameterDescriptor(name=s.name, description=f'{s.description}{units}',
-                            additional_constraints='; '.join(limits),
+                            additional_constraints='; '.join(limits), read_only=read_only,
                             dynamic_typing=s.choices is None and not isinstance(s.default,
                                                                                  (bool, str)))
     if s.low is not None and s.high is not None and s.length is None:
@@ -117,12 +121,16 @@ class NodeParameters:
         Called with the new (Config, values) after an accepted runtime change.
     computed : sequence of (name, default)
         Parameters the node publishes (gains); outside changes are rejected.
+    read_only : iterable of str, or True
+        Parameters that cannot change after start (True: all of them); a runtime change
+        is refused by rclpy with the reason "read-only".
     """
 
     def __init__(self, node: Node, sections: Sequence[str], local: Sequence[ParameterSpec] = (),
                  check: Callable[[Config, dict[str, Any]], None] | None = None,
                  on_change: Callable[[Config, dict[str, Any]], None] | None = None,
-                 computed: Iterable[tuple[str, Any]] = ()) -> None:
+                 computed: Iterable[tuple[str, Any]] = (),
+                 read_only: Iterable[str] | bool = ()) -> None:
         self._node = node
         self._core = {s.name: s for s in parameter_specs(*sections)}
         self._local = {s.name: s for s in local}
@@ -133,10 +141,13 @@ class NodeParameters:
         self._declaring = True
         self.config = Config()
         self.values: dict[str, Any] = {s.name: s.default for s in local}
+        fixed = (set(self._core) | set(self._local) if read_only is True
+                 else set(read_only or ()))
         node.add_on_set_parameters_callback(self._validate)
         try:
             for s in [*self._core.values(), *self._local.values()]:
-                node.declare_parameter(s.name, _ros_default(s.default), _descriptor(s))
+                node.declare_parameter(s.name, _ros_default(s.default),
+                                       _descriptor(s, s.name in fixed))
             for name, default in self._computed.items():
                 node.declare_parameter(name, default, ParameterDescriptor(
                     name=name, description='computed by the node; read it, do not set it'))
@@ -218,6 +229,11 @@ def route_core_logging(node: Node) -> None:
         core.propagate = False
 
 
+def uses_sim_time(node: Node) -> bool:
+    """True when the node runs on /clock (lock-step): its samples cannot go stale."""
+    return node.get_parameter('use_sim_time').value is True
+
+
 def ns_to_s(ns: int) -> float:
     """Nanoseconds to seconds."""
     return ns * 1e-9
@@ -235,8 +251,9 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
                until: Callable[[Sequence[Node]], Future[bool] | None] | None = None) -> int:
     """Create nodes, spin them on one EventsExecutor, shut down cleanly.
 
-    Returns the process exit code: 0, or 1 when a node could not start (the reason,
-    with the parameter, value and limit, is logged).
+    Returns the process exit code: 0; 1 when a node could not start (the reason,
+    with the parameter, value and limit, is printed); 2 when ``until`` completed with
+    False (the run failed, for example a lock-step loop that stalled).
     """
     rclpy.init(args=args)
     nodes: list[Node] = []
@@ -253,6 +270,8 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         # poll, keeping a quarter of a core busy on an idle node; timed waits sleep.
         while rclpy.ok() and not future.done():
             executor.spin_until_future_complete(future, timeout_sec=0.5)
+        if future.done() and future.result() is False:
+            code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except CipError as err:

@@ -1,0 +1,403 @@
+"""Fail-safe logic of the loop, ROS-free: watchdogs, rail soft limits, falls, arming.
+
+The nodes stay thin adapters around these pieces:
+
+- ``Watchdog`` and ``StopRamp`` time a stream of samples on a steady clock. The
+  stepper driver ramps the cart to standstill at its acceleration limit once
+  commands have been missing for ``safety.command_timeout_s``, one stop sample per
+  elapsed sample period, so a late timer does not soften the ramp.
+- ``RailGuard`` brakes the cart before the soft limit: a command is refused when,
+  after one more sample at the velocity it asks for, the braking distance
+  v^2 / (2 a_max) would no longer fit before +-``safety.soft_limit_m``.
+- ``ArmingSupervisor`` is the controller's arm/disarm state machine: it trips
+  (disarms, latched) when the pendulum falls past ``safety.fall_angle_rad``, when the
+  cart's stopping point leaves the soft limits, or when the state goes stale; it
+  re-arms only on request and only from a safe state.
+
+A disarmed or starved controller publishes no command; the stepper's watchdog is
+then the single path that stops the cart. The worst-case stop time from the last
+command is ``stop_time_bound_s``: the timeout, plus v_max / a_max, plus a margin for
+the scheduling of a machine that is not real-time.
+
+The rail is an assumption: the paper gives no rail length. The defaults take end
+stops at +-0.5 m and soft limits at +-0.45 m; the paper's stabilisation runs peak at
+0.34 m (ILQR), so nominal runs never come near them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import Enum, IntEnum
+import math
+from typing import Any, NamedTuple
+
+from cip_ros.core.config import ParameterSpec, StepperConfig
+from cip_ros.core.errors import ConfigError
+from cip_ros.core.records import PlantState
+
+END_STOP_M = 0.5
+"""Assumed distance of the rail's end stops from the cart's home (m)."""
+SOFT_LIMIT_M = 0.45
+"""Assumed soft limit of the cart position, inside the end stops (m)."""
+SCHEDULING_MARGIN_S = 0.1
+"""Allowance for timer gaps and process scheduling in ``stop_time_bound_s`` (s)."""
+
+
+def _spec(name: str, default: Any, units: str, description: str, *,
+          low: float | None = None, high: float | None = None, low_open: bool = False,
+          high_open: bool = False) -> ParameterSpec:
+    return ParameterSpec(name, default, units, description, low, high, low_open, high_open,
+                         None, None)
+
+
+SAFETY_SPECS: dict[str, ParameterSpec] = {s.name: s for s in (
+    _spec('safety.fall_angle_rad', 0.5, 'rad', 'controller: |theta| beyond which the '
+          'pendulum counts as fallen; the controller trips and stops commanding',
+          low=0.0, high=math.pi / 2, low_open=True),
+    _spec('safety.arm_angle_rad', 0.2, 'rad', 'controller: largest |theta| from which it '
+          'arms', low=0.0, high=math.pi / 2, low_open=True),
+    _spec('safety.arm_rate_rad_s', 0.5, 'rad/s', 'controller: largest |theta_dot| from '
+          'which it arms', low=0.0, low_open=True),
+    _spec('safety.arm_speed_m_s', 0.05, 'm/s', 'controller: largest cart speed from which '
+          'it arms', low=0.0, low_open=True),
+    _spec('safety.arm_on_start', True, '', 'controller: arm on the first state estimate if '
+          'that state is safe (false: wait for the arm service)'),
+    _spec('safety.state_timeout_s', 0.05, 's', 'controller (wall clock only): trip when no '
+          'state estimate has arrived for this long', low=0.001, high=10.0),
+    _spec('safety.soft_limit_m', SOFT_LIMIT_M, 'm', 'cart rail soft limit |x|, inside the '
+          'end stops (assumed rail; the paper gives none): the stepper brakes so the cart '
+          'stops inside it, the controller trips when its stopping point leaves it',
+          low=0.0, low_open=True),
+    _spec('safety.end_stop_m', END_STOP_M, 'm', 'plant_sim: |x| of the rail end stops '
+          '(assumed); reaching one is reported as an error', low=0.0, low_open=True),
+    _spec('safety.command_timeout_s', 0.01, 's', 'stepper_driver (wall clock only): ramp '
+          'to a stop at the acceleration limit when no valid command has come for this '
+          'long', low=0.001, high=1.0),
+    _spec('safety.max_input_age_s', 0.05, 's', 'wall clock only: reject input samples '
+          'whose stamp is older than this, or this far in the future', low=0.001,
+          high=10.0),
+    _spec('safety.stall_timeout_s', 5.0, 's', 'plant_sim lockstep: end the run with an '
+          'error when the loop has given no command for this long (0 = wait forever)',
+          low=0.0),
+    _spec('diagnostics_period_s', 1.0, 's', 'period of the /diagnostics status', low=0.05,
+          high=60.0),
+)}
+
+
+def safety_specs(*names: str) -> list[ParameterSpec]:
+    """The specs of the named safety parameters (each node declares its own subset)."""
+    unknown = [n for n in names if n not in SAFETY_SPECS]
+    if unknown:
+        raise ConfigError(f'unknown safety parameter(s) {", ".join(unknown)}; known: '
+                          f'{", ".join(SAFETY_SPECS)}')
+    return [SAFETY_SPECS[n] for n in names]
+
+
+def braking_distance_m(velocity_m_s: float, deceleration_m_s2: float) -> float:
+    """Distance to standstill at constant deceleration, v^2 / (2 a) (m)."""
+    if not deceleration_m_s2 > 0.0:
+        raise ConfigError(f'braking deceleration = {deceleration_m_s2!r} m/s^2 must be > 0')
+    return velocity_m_s * velocity_m_s / (2.0 * deceleration_m_s2)
+
+
+def stop_time_bound_s(command_timeout_s: float, max_velocity_m_s: float,
+                      max_acceleration_m_s2: float,
+                      margin_s: float = SCHEDULING_MARGIN_S) -> float:
+    """Worst-case time from the last command to a standing cart (s).
+
+    The watchdog waits ``command_timeout_s``, then ramps from at most v_max at a_max.
+    """
+    return command_timeout_s + max_velocity_m_s / max_acceleration_m_s2 + margin_s
+
+
+def next_stepper_velocity(config: StepperConfig, velocity_m_s: float,
+                          acceleration_m_s2: float, dt_s: float) -> float:
+    """The velocity the stepper driver will hold after one sample of ``acceleration_m_s2``.
+
+    The same limits as ``StepperDriver.command``: acceleration, then velocity, clipped.
+    """
+    a_max = config.max_acceleration_m_s2
+    accel = min(max(acceleration_m_s2, -a_max), a_max)
+    v_max = config.max_velocity_m_s
+    return min(max(velocity_m_s + accel * dt_s, -v_max), v_max)
+
+
+class RailGuard:
+    """Soft limits of the cart rail, kept by braking at the acceleration limit.
+
+    A sample that would hold velocity v' from position x is allowed while
+    x + v' dt + v'^2 / (2 a) stays inside the soft limit (on the side the cart moves
+    to). Braking one sample at a from velocity v shortens the remaining stopping
+    distance by v dt - a dt^2 / 2 >= (v - a dt) dt, so once a sample is allowed the
+    brake always stops the cart inside the limit: the limit is never crossed by the
+    commanded motion, whatever the controller asks.
+
+    Parameters
+    ----------
+    soft_limit_m : float
+        Allowed |x| (m).
+    deceleration_m_s2 : float
+        Braking deceleration, the stepper's acceleration limit (m/s^2).
+    dt_s : float
+        Sample time (s).
+    """
+
+    def __init__(self, soft_limit_m: float, deceleration_m_s2: float, dt_s: float) -> None:
+        if not soft_limit_m > 0.0:
+            raise ConfigError(f'safety.soft_limit_m = {soft_limit_m!r} m must be > 0')
+        if not deceleration_m_s2 > 0.0:
+            raise ConfigError(f'braking deceleration = {deceleration_m_s2!r} m/s^2 must be > 0')
+        if not dt_s > 0.0:
+            raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
+        self.soft_limit_m = soft_limit_m
+        self.deceleration_m_s2 = deceleration_m_s2
+        self.dt_s = dt_s
+        self._inv_2a = 1.0 / (2.0 * deceleration_m_s2)
+
+    def stopping_point_m(self, position_m: float, velocity_m_s: float) -> float:
+        """Where the cart comes to rest if it brakes now (m)."""
+        return position_m + velocity_m_s * abs(velocity_m_s) * self._inv_2a
+
+    def must_brake(self, position_m: float, next_velocity_m_s: float) -> bool:
+        """True when holding ``next_velocity_m_s`` for one sample would overrun the limit."""
+        v = next_velocity_m_s
+        if v > 0.0:
+            return position_m + v * self.dt_s + v * v * self._inv_2a > self.soft_limit_m
+        if v < 0.0:
+            return position_m + v * self.dt_s - v * v * self._inv_2a < -self.soft_limit_m
+        return False
+
+
+class Watchdog:
+    """Deadline on a stream of samples, in integer nanoseconds of a steady clock.
+
+    Parameters
+    ----------
+    timeout_s : float
+        Longest allowed gap between two ``feed`` calls (s).
+    """
+
+    def __init__(self, timeout_s: float) -> None:
+        if not timeout_s > 0.0:
+            raise ConfigError(f'watchdog timeout = {timeout_s!r} s must be > 0')
+        self.timeout_ns = int(round(timeout_s * 1e9))
+        self.last_ns: int | None = None
+
+    def feed(self, now_ns: int) -> None:
+        """A sample arrived at ``now_ns``."""
+        self.last_ns = now_ns
+
+    def age_s(self, now_ns: int) -> float:
+        """Time since the last sample (s); infinite before the first."""
+        if self.last_ns is None:
+            return math.inf
+        return (now_ns - self.last_ns) * 1e-9
+
+    def expired(self, now_ns: int) -> bool:
+        """True when samples have started and the last is older than the timeout."""
+        return self.last_ns is not None and now_ns - self.last_ns > self.timeout_ns
+
+
+class StopRamp:
+    """Paces a ramp to standstill by elapsed time: one stop sample per sample period.
+
+    Parameters
+    ----------
+    dt_s : float
+        Sample time (s).
+    max_catch_up : int
+        Most stop samples issued at once after a late timer tick.
+    """
+
+    def __init__(self, dt_s: float, max_catch_up: int = 50) -> None:
+        if not dt_s > 0.0:
+            raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
+        self.dt_ns = int(round(dt_s * 1e9))
+        self.max_catch_up = max_catch_up
+        self._issued_ns = 0
+
+    def start(self, now_ns: int) -> None:
+        """Begin the ramp: the first stop sample is due at ``now_ns``."""
+        self._issued_ns = now_ns - self.dt_ns
+
+    def due(self, now_ns: int) -> int:
+        """Stop samples due since the last call (0 or more)."""
+        n = (now_ns - self._issued_ns) // self.dt_ns
+        if n <= 0:
+            return 0
+        if n > self.max_catch_up:
+            self._issued_ns = now_ns
+            return self.max_catch_up
+        self._issued_ns += n * self.dt_ns
+        return int(n)
+
+
+class ArmState(str, Enum):
+    """Whether the controller may command the cart."""
+
+    ARMED = 'armed'
+    DISARMED = 'disarmed'
+    """Not armed yet, or disarmed on request."""
+    TRIPPED = 'tripped'
+    """Disarmed by a fault (fall, rail, stale state); latched until re-armed."""
+
+
+@dataclass(frozen=True)
+class ArmingLimits:
+    """Thresholds of the controller's supervisor (rad, rad/s, m, m/s, m/s^2, s)."""
+
+    fall_angle_rad: float = 0.5
+    arm_angle_rad: float = 0.2
+    arm_rate_rad_s: float = 0.5
+    arm_speed_m_s: float = 0.05
+    soft_limit_m: float = SOFT_LIMIT_M
+    deceleration_m_s2: float = 20.0
+    state_timeout_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ('fall_angle_rad', 'arm_angle_rad', 'arm_rate_rad_s', 'arm_speed_m_s',
+                     'soft_limit_m', 'deceleration_m_s2', 'state_timeout_s'):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+                raise ConfigError(f'{name} = {value!r} must be a finite number > 0')
+        if not self.arm_angle_rad < self.fall_angle_rad:
+            raise ConfigError(f'safety.arm_angle_rad = {self.arm_angle_rad!r} must be < '
+                              f'safety.fall_angle_rad = {self.fall_angle_rad!r}: an armed '
+                              f'controller would trip at once')
+
+    @classmethod
+    def from_values(cls, values: Mapping[str, Any],
+                    deceleration_m_s2: float) -> ArmingLimits:
+        """Limits from a node's ``safety.*`` parameter values."""
+        return cls(float(values['safety.fall_angle_rad']),
+                   float(values['safety.arm_angle_rad']),
+                   float(values['safety.arm_rate_rad_s']),
+                   float(values['safety.arm_speed_m_s']),
+                   float(values['safety.soft_limit_m']), deceleration_m_s2,
+                   float(values['safety.state_timeout_s']))
+
+
+class ArmingSupervisor:
+    """The controller's arm/disarm state machine.
+
+    ``check`` runs on every state estimate while armed and trips on a fall or on a
+    stopping point outside the soft limits; ``check_fresh`` trips on a stale state.
+    A trip is latched: only ``arm`` leaves it, and ``arm`` succeeds only from a safe
+    state (upright and slow pendulum, slow cart inside the rail, fresh estimate).
+    """
+
+    def __init__(self, limits: ArmingLimits) -> None:
+        self.limits = limits
+        self._rail = RailGuard(limits.soft_limit_m, limits.deceleration_m_s2, 1.0)
+        self.state = ArmState.DISARMED
+        self.armed = False
+        self.reason = 'not armed yet'
+        self.trips = 0
+        self.arms = 0
+
+    def set_limits(self, limits: ArmingLimits) -> None:
+        """New thresholds; the arm state is kept."""
+        self.limits = limits
+        self._rail = RailGuard(limits.soft_limit_m, limits.deceleration_m_s2, 1.0)
+
+    def check(self, state: PlantState) -> bool:
+        """Trip on a fall or a rail overrun; True while the controller stays armed."""
+        fall = self.limits.fall_angle_rad
+        theta = state[2]
+        if not -fall <= theta <= fall:  # NaN trips too
+            self.trip(f'pendulum fell: |theta| = {abs(theta):.3f} rad > '
+                      f'safety.fall_angle_rad = {fall:g} rad')
+            return False
+        stop = self._rail.stopping_point_m(state[0], state[1])
+        limit = self.limits.soft_limit_m
+        if not -limit <= stop <= limit:
+            self.trip(f'cart would stop at x = {stop:.3f} m (x = {state[0]:.3f} m, '
+                      f'v = {state[1]:.3f} m/s), beyond safety.soft_limit_m = +-{limit:g} m')
+            return False
+        return True
+
+    def check_fresh(self, age_s: float) -> bool:
+        """Trip when armed and the newest state is older than the timeout."""
+        timeout = self.limits.state_timeout_s
+        if self.armed and age_s > timeout:
+            self.trip(f'state estimate stale: none for {age_s:.3f} s > '
+                      f'safety.state_timeout_s = {timeout:g} s')
+            return False
+        return True
+
+    def unsafe_reason(self, state: PlantState | None, age_s: float) -> str | None:
+        """Why arming from ``state`` (received ``age_s`` ago) is unsafe; None if it is safe."""
+        lim = self.limits
+        if state is None:
+            return 'no state estimate received yet'
+        if not age_s <= lim.state_timeout_s:
+            return (f'state estimate stale: the newest is {age_s:.3f} s old > '
+                    f'safety.state_timeout_s = {lim.state_timeout_s:g} s')
+        x, v, theta, rate = state
+        if not abs(theta) <= lim.arm_angle_rad:
+            return (f'pendulum not upright: |theta| = {abs(theta):.3f} rad > '
+                    f'safety.arm_angle_rad = {lim.arm_angle_rad:g} rad')
+        if not abs(rate) <= lim.arm_rate_rad_s:
+            return (f'pendulum moving: |theta_dot| = {abs(rate):.3f} rad/s > '
+                    f'safety.arm_rate_rad_s = {lim.arm_rate_rad_s:g} rad/s')
+        if not abs(v) <= lim.arm_speed_m_s:
+            return (f'cart moving: |x_dot| = {abs(v):.3f} m/s > '
+                    f'safety.arm_speed_m_s = {lim.arm_speed_m_s:g} m/s')
+        stop = self._rail.stopping_point_m(x, v)
+        if not abs(stop) <= lim.soft_limit_m:
+            return (f'cart outside the rail: stopping point x = {stop:.3f} m beyond '
+                    f'safety.soft_limit_m = +-{lim.soft_limit_m:g} m')
+        return None
+
+    def arm(self, state: PlantState | None, age_s: float) -> tuple[bool, str]:
+        """Arm if the state is safe; (success, message with the reason)."""
+        if self.armed:
+            return True, 'already armed'
+        why = self.unsafe_reason(state, age_s)
+        if why is not None:
+            return False, f'cannot arm: {why}'
+        self.state, self.armed = ArmState.ARMED, True
+        self.reason = 'armed'
+        self.arms += 1
+        return True, 'armed'
+
+    def disarm(self, reason: str = 'disarmed on request') -> None:
+        """Disarm without a fault (a request); a trip stays a trip."""
+        if self.state is ArmState.TRIPPED:
+            return
+        self.state, self.armed = ArmState.DISARMED, False
+        self.reason = reason
+
+    def trip(self, reason: str) -> None:
+        """Disarm because of a fault; latched until ``arm``."""
+        self.state, self.armed = ArmState.TRIPPED, False
+        self.reason = reason
+        self.trips += 1
+
+
+class Health(IntEnum):
+    """Level of a node's health report (the values of diagnostic_msgs/DiagnosticStatus)."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
+    STALE = 3
+
+
+class HealthReport(NamedTuple):
+    """What one node reports on /diagnostics: a level, a summary and key-value pairs."""
+
+    name: str
+    level: Health
+    message: str
+    hardware_id: str
+    values: tuple[tuple[str, str], ...]
+
+    def value(self, key: str) -> str:
+        """The value reported under ``key``."""
+        for k, v in self.values:
+            if k == key:
+                return v
+        raise KeyError(f'{self.name} reports no {key!r}; it reports '
+                       f'{", ".join(k for k, _ in self.values)}')

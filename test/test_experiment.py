@@ -1,0 +1,71 @@
+"""The recorder in the composed graph, and the experiment command end to end."""
+
+from __future__ import annotations
+
+from pathlib import Path
+import subprocess
+import sys
+
+import pytest
+from rclpy.parameter import Parameter
+
+from cip_ros.analysis.bagdata import load_run
+from cip_ros.nodes.common import spin_nodes
+from cip_ros.nodes.recorder import Recorder
+from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+from cip_ros.topics import LOOP_TOPICS
+from graph_tools import fresh_domain_id, ros_env
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_recorder_gets_every_sample_of_every_loop_topic(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, storage: str) -> None:
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    bag = tmp_path / 'bag'
+
+    def recorder(sim_time: bool) -> Recorder:
+        return Recorder(parameter_overrides=[
+            Parameter('use_sim_time', value=sim_time), Parameter('bag_path', value=str(bag)),
+            Parameter('storage', value=storage),
+            Parameter('metadata_json', value='{"controller_type": "smc", "alpha": 0.7}')])
+
+    code = spin_nodes(graph_factories([recorder], [Parameter('wait_for_subscribers', value=2)]),
+                      ['--ros-args', '-p', 'duration_s:=2.0'], until=plant_finished)
+    assert code == 0
+    run = load_run(bag)
+    assert (bag / 'metadata.yaml').is_file()
+    assert run.metadata['controller_type'] == 'smc'
+    for topic in LOOP_TOPICS:
+        series = run.series(topic)
+        assert series.count == 2001, topic.name
+        assert series.stamp_ns is not None
+        assert list(series.stamp_ns[:3]) == [0, 1_000_000, 2_000_000]
+
+
+def test_experiment_command_writes_the_report(tmp_path: Path) -> None:
+    out = tmp_path / 'report'
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / 'experiment'), 'table2', '--duration', '2',
+         '--out', str(out), '--progress', '1'], env=ros_env(fresh_domain_id()),
+        capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert '[2/2] smc_alpha0.7' in result.stdout
+    assert 'simulated' in result.stdout  # progress lines
+    report = (out / 'report.md').read_text()
+    assert 'Table II' in report and '| ilqr |' in report and '| smc_alpha0.7 |' in report
+    assert '1.6714' in report and '0.6233' in report  # the paper's values beside
+    for name in ('cart_position', 'pendulum_angle', 'control_input'):
+        assert (out / 'figures' / 'table2' / f'{name}.png').stat().st_size > 10_000
+    for label in ('ilqr', 'smc_alpha0.7'):
+        assert (out / 'bags' / label / 'metadata.yaml').is_file()
+
+
+def test_experiment_rejects_a_bad_parameter_file(tmp_path: Path) -> None:
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('/**:\n  ros__parameters:\n    k_sw: 0.0\n')
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / 'experiment'), 'table2', '--params', str(bad),
+         '--out', str(tmp_path / 'r')], env=ros_env(fresh_domain_id()),
+        capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert 'k_sw = 0.0 must be > 0' in result.stderr

@@ -6,6 +6,7 @@ from pathlib import Path
 import subprocess
 import sys
 
+from graph_tools import fresh_domain_id, ros_env
 import pytest
 from rclpy.parameter import Parameter
 
@@ -14,7 +15,6 @@ from cip_ros.nodes.common import spin_nodes
 from cip_ros.nodes.recorder import Recorder
 from cip_ros.nodes.sim_graph import graph_factories, plant_finished
 from cip_ros.topics import LOOP_TOPICS
-from graph_tools import fresh_domain_id, ros_env
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])

@@ -59,11 +59,18 @@ def cart_pendulum_rhs(t: float, x: Sequence[float], u: float,
     params : PendulumCoefficients
         Model coefficients.
     """
-    theta = x[2]
-    rate = x[3]
-    accel = (params.gravity_1_s2 * math.sin(theta) - params.input_1_m * u * math.cos(theta)
-             - params.damping_1_s * rate)
-    return (x[1], u, rate, accel)
+    return (x[1], u, x[3], pendulum_acceleration(x[2], x[3], u, params))
+
+
+def pendulum_acceleration(theta: float, rate: float, u: float,
+                          params: PendulumCoefficients) -> float:
+    """Angular acceleration theta'' (rad/s^2) at theta (rad), rate (rad/s) and cart accel u.
+
+    The pendulum row of ``cart_pendulum_rhs``; the plant integrates it on its own
+    because the cart's motion is imposed by the stepper.
+    """
+    return (params.gravity_1_s2 * math.sin(theta) - params.input_1_m * u * math.cos(theta)
+            - params.damping_1_s * rate)
 
 
 def nonlinear_system(params: PhysicalParameters) -> control.NonlinearIOSystem:

@@ -4,12 +4,14 @@ The cart is position-driven: it moves by the microsteps actually issued. Within 
 sample the step rate is constant, so the cart velocity is piecewise constant and
 each change of rate is an acceleration impulse on the pendulum; its effect,
 theta_dot += -(m_p L / J) cos(theta) dv, is applied exactly at the sample
-boundary. Between boundaries the pendulum follows ``cart_pendulum_rhs`` under the
-matched disturbance d_m(t), integrated with one classical RK4 step per sample
-(the pendulum's time constants are ~0.2 s, 200 times the 1 ms step).
+boundary. Between boundaries the pendulum follows the pendulum row of
+``cart_pendulum_rhs`` with zero cart acceleration, integrated with one classical
+RK4 step per sample (the pendulum's time constants are ~0.2 s, 200 times the 1 ms
+step).
 
-The matched disturbance acts as an extra cart acceleration (eq. 7): the cart's
-position is the issued microsteps plus the double integral of d_m.
+A stepper cannot be pushed off its steps, so the paper's matched disturbance d_m
+(eq. 7) enters at the actuator, added to the commanded acceleration by the
+stepper driver (``StepperDriver.command``), not here.
 """
 
 from __future__ import annotations
@@ -18,28 +20,25 @@ import math
 
 from cip_ros.core.config import PhysicalParameters, StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
-from cip_ros.core.model import cart_pendulum_rhs, PendulumCoefficients
+from cip_ros.core.model import pendulum_acceleration, PendulumCoefficients
 from cip_ros.core.records import PlantState
 
 
-def rk4_step(t: float, x: tuple[float, float, float, float], h: float,
-             u_start: float, u_mid: float, u_end: float,
-             coeffs: PendulumCoefficients) -> tuple[float, float, float, float]:
-    """One classical Runge-Kutta step of ``cart_pendulum_rhs`` with a time-varying input."""
-    f = cart_pendulum_rhs
-    k1 = f(t, x, u_start, coeffs)
+def rk4_pendulum_step(theta: float, rate: float, h: float, u: float,
+                      coeffs: PendulumCoefficients) -> tuple[float, float]:
+    """One classical Runge-Kutta step of the pendulum row of the model, u held constant."""
+    f = pendulum_acceleration
     h2 = 0.5 * h
-    k2 = f(t + h2, (x[0] + h2 * k1[0], x[1] + h2 * k1[1], x[2] + h2 * k1[2],
-                    x[3] + h2 * k1[3]), u_mid, coeffs)
-    k3 = f(t + h2, (x[0] + h2 * k2[0], x[1] + h2 * k2[1], x[2] + h2 * k2[2],
-                    x[3] + h2 * k2[3]), u_mid, coeffs)
-    k4 = f(t + h, (x[0] + h * k3[0], x[1] + h * k3[1], x[2] + h * k3[2],
-                   x[3] + h * k3[3]), u_end, coeffs)
+    a1 = f(theta, rate, u, coeffs)
+    r2 = rate + h2 * a1
+    a2 = f(theta + h2 * rate, r2, u, coeffs)
+    r3 = rate + h2 * a2
+    a3 = f(theta + h2 * r2, r3, u, coeffs)
+    r4 = rate + h * a3
+    a4 = f(theta + h * r3, r4, u, coeffs)
     h6 = h / 6.0
-    return (x[0] + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
-            x[1] + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
-            x[2] + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]),
-            x[3] + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]))
+    return (theta + h6 * (rate + 2.0 * r2 + 2.0 * r3 + r4),
+            rate + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4))
 
 
 class CartPendulumPlant:
@@ -92,9 +91,7 @@ class CartPendulumPlant:
         velocity = step_rate_hz * self.m_per_microstep
         rate -= self._input_1_m * math.cos(theta) * (velocity - self._stepper_velocity_m_s)
         self._stepper_velocity_m_s = velocity
-        # The cart coasts within the sample; only the pendulum half of the state matters.
-        x = rk4_step(self.sample * self.dt_s, (0.0, 0.0, theta, rate), self.dt_s, 0.0, 0.0,
-                     0.0, self.coeffs)
-        self._theta = (x[2], x[3])
+        # The cart coasts within the sample (u = 0): only the pendulum row is integrated.
+        self._theta = rk4_pendulum_step(theta, rate, self.dt_s, 0.0, self.coeffs)
         self.total_microsteps = int(total_microsteps)
         self.sample += 1

@@ -24,6 +24,8 @@ import subprocess
 import sys
 import time
 
+from rclpy.node import Node
+
 from cip_ros.nodes.common import percentile, spin_nodes
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import graph_factories, plant_finished
@@ -42,14 +44,13 @@ def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
     """One in-process run; figures from the plant node itself."""
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     marks: dict[str, float] = {}
-    holder: list[PlantSim] = []
-    factories = graph_factories()
+    created: list[Node] = []
+    factories = graph_factories(created=created)
     make_plant = factories[0]
 
-    def plant() -> PlantSim:
+    def plant() -> Node:
         node = make_plant()
         assert isinstance(node, PlantSim)
-        holder.append(node)
         publish = node._publish_sample
 
         def first_publish() -> None:
@@ -66,7 +67,8 @@ def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
                                   '-p', f'mode:={mode}', '-p', f'duration_s:={seconds}'],
                       until=plant_finished)
     assert code == 0
-    node = holder[0]
+    node = created[0]
+    assert isinstance(node, PlantSim)
     wall = marks['end'] - marks['start']
     stats = node.cycle_statistics()
     lat = [v * 1e-6 for v in node.latencies_ns]

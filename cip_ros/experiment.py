@@ -88,7 +88,7 @@ def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
     metadata = {'label': spec.label, 'controller_type': spec.controller_type,
                 'alpha': spec.alpha, 'scenario': spec.scenario, 'mode': mode,
                 'sensors': 'encoders', 'sample_rate_hz': load_config(params_file).sample_rate_hz}
-    holder: list[PlantSim] = []
+    created: list[Node] = []
 
     def recorder(sim_time: bool) -> Node:
         return Recorder(parameter_overrides=[
@@ -96,20 +96,15 @@ def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
             Parameter('storage', value=storage),
             Parameter('metadata_json', value=json.dumps(metadata))])
 
+    def plant() -> PlantSim | None:
+        node = created[0] if created else None
+        return node if isinstance(node, PlantSim) else None
+
     def progress(sim_time: bool) -> Node:
-        return _Progress(lambda: holder[0] if holder else None, spec.label, progress_s)
+        return _Progress(plant, spec.label, progress_s)
 
     factories = graph_factories([recorder, progress],
-                                [Parameter('wait_for_subscribers', value=2)])
-    make_plant = factories[0]
-
-    def plant() -> Node:
-        node = make_plant()
-        assert isinstance(node, PlantSim)
-        holder.append(node)
-        return node
-
-    factories[0] = plant
+                                [Parameter('wait_for_subscribers', value=2)], created)
     overrides = {'controller_type': spec.controller_type, 'alpha': spec.alpha,
                  'scenario': spec.scenario, 'mode': mode,
                  'disturbance_scenario': spec.scenario}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 import dataclasses
-import sys
 
 from graph_tools import fresh_domain_id, Probe
 import numpy as np
@@ -21,18 +20,15 @@ from cip_ros.nodes.sim_graph import graph_factories, plant_finished
 
 
 def _run_graph(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
-               make_probe: Callable[[], Probe] = Probe) -> tuple[Probe, list[Node]]:
-    """Run the composed graph plus a probe; return the probe and the graph's nodes."""
+               make_probe: Callable[[], Probe] = Probe,
+               nodes: list[Node] | None = None) -> tuple[Probe, list[Node]]:
+    """Run the composed graph plus a probe; return the probe and the graph's nodes.
+
+    ``nodes`` (when given) fills with the nodes as they are made.
+    """
     monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
-    nodes: list[Node] = []
-
-    def keep(factory: Callable[[], Node]) -> Callable[[], Node]:
-        def make() -> Node:
-            nodes.append(factory())
-            return nodes[-1]
-        return make
-
-    factories = [keep(f) for f in graph_factories([lambda sim_time: make_probe()])]
+    nodes = nodes if nodes is not None else []
+    factories = graph_factories([lambda sim_time: make_probe()], created=nodes)
     code = spin_nodes(factories, ['--ros-args', '-p', 'wait_for_subscribers:=2', *ros_args],
                       until=plant_finished)
     assert code == 0
@@ -60,35 +56,20 @@ def test_lockstep_graph_equals_offline_runner(monkeypatch: pytest.MonkeyPatch,
 
 def test_controller_switch_on_a_running_graph_is_bumpless(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    controllers: list[ControllerNode] = []
+    nodes: list[Node] = []
 
     def switch(probe: Probe, n: int, u: float) -> None:
         if n == 1500:
-            result = controllers[0].set_parameters([Parameter('controller_type',
-                                                              value='ilqr')])[0]
+            controller = next(x for x in nodes if isinstance(x, ControllerNode))
+            result = controller.set_parameters([Parameter('controller_type',
+                                                          value='ilqr')])[0]
             assert result.successful, result.reason
 
-    def make_probe() -> Probe:
-        return Probe(on_command=switch)
-
-    original = graph_factories
-
-    def capture(extra: list[Callable[[bool], Node]]) -> list[Callable[[], Node]]:
-        factories = original(extra)
-        controller_factory = factories[3]
-
-        def make_controller() -> Node:
-            node = controller_factory()
-            assert isinstance(node, ControllerNode)
-            controllers.append(node)
-            return node
-        factories[3] = make_controller
-        return factories
-
-    monkeypatch.setattr(sys.modules[__name__], 'graph_factories', capture)
-    probe, _ = _run_graph(monkeypatch, ['-p', 'duration_s:=3.0', '-p', 'controller_type:=smc'],
-                          make_probe)
-    assert controllers[0].params.config.controller.controller_type == 'ilqr'
+    probe, graph = _run_graph(monkeypatch, ['-p', 'duration_s:=3.0',
+                                            '-p', 'controller_type:=smc'],
+                              lambda: Probe(on_command=switch), nodes)
+    controller = next(x for x in graph if isinstance(x, ControllerNode))
+    assert controller.params.config.controller.controller_type == 'ilqr'
     _, truth, u = probe.arrays()
     du = np.abs(np.diff(u))
     # The step at the switch (command 1500 -> 1501) is no larger than the loop's

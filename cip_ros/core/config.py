@@ -344,15 +344,20 @@ def ros_parameters(document: Mapping[str, Any], node_name: str | None = None) ->
     return flat
 
 
+def read_yaml(path: Path, what: str) -> Any:
+    """Parse a YAML file; ConfigError names the file and what it was meant to be."""
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as err:
+        raise ConfigError(f'cannot read {what} {path}: {err}') from err
+    except yaml.YAMLError as err:
+        raise ConfigError(f'{what} {path} is not valid YAML: {err}') from err
+
+
 def load_config(path: str | Path, base: Config | None = None) -> Config:
     """Load a Config from a ROS 2 parameters file or a plain nested YAML mapping."""
     path = Path(path)
-    try:
-        document = yaml.safe_load(path.read_text())
-    except OSError as err:
-        raise ConfigError(f'cannot read configuration file {path}: {err}') from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f'configuration file {path} is not valid YAML: {err}') from err
+    document = read_yaml(path, 'configuration file')
     if document is None:
         return base or Config()
     if not isinstance(document, Mapping):

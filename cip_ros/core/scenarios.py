@@ -9,8 +9,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from cip_ros.core.config import read_yaml
 from cip_ros.core.disturbance import DisturbanceProfile
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.records import PlantState
@@ -74,12 +73,7 @@ def scenario_from_mapping(name: str, item: Mapping[str, Any]) -> Scenario:
 def load_scenarios(path: str | Path | None = None) -> dict[str, Scenario]:
     """All scenarios of a YAML file (default: config/scenarios.yaml)."""
     path = Path(path) if path is not None else config_dir() / 'scenarios.yaml'
-    try:
-        document = yaml.safe_load(path.read_text())
-    except OSError as err:
-        raise ConfigError(f'cannot read scenarios file {path}: {err}') from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f'scenarios file {path} is not valid YAML: {err}') from err
+    document = read_yaml(path, 'scenarios file')
     if not isinstance(document, Mapping) or not document:
         raise ConfigError(f'scenarios file {path} must map scenario names to entries')
     return {str(k): scenario_from_mapping(str(k), v) for k, v in document.items()}

@@ -34,24 +34,33 @@ LOOP_NODES: tuple[Callable[..., Node], ...] = (EncoderDriver, StateEstimator, Co
 
 
 def graph_factories(extra: Sequence[Callable[[bool], Node]] = (),
-                    plant_overrides: Sequence[Parameter[Any]] = ()) -> list[Callable[[], Node]]:
-    """Factories of plant_sim, the four loop nodes and ``extra`` (given use_sim_time)."""
-    holder: dict[str, PlantSim] = {}
+                    plant_overrides: Sequence[Parameter[Any]] = (),
+                    created: list[Node] | None = None) -> list[Callable[[], Node]]:
+    """Factories of plant_sim, the four loop nodes and ``extra`` (given use_sim_time).
 
-    def plant() -> Node:
-        holder['plant'] = PlantSim(parameter_overrides=list(plant_overrides))
-        return holder['plant']
+    Each node is appended to ``created`` (when given) as it is made, in this order,
+    so a caller can reach the running nodes (``created[0]`` is the plant).
+    """
+    nodes = created if created is not None else []
+
+    def keep(node: Node) -> Node:
+        nodes.append(node)
+        return node
+
+    def sim_time() -> bool:
+        plant = nodes[0]
+        assert isinstance(plant, PlantSim)
+        return plant.mode == 'lockstep'
 
     def loop_node(cls: Callable[..., Node]) -> Callable[[], Node]:
-        def make() -> Node:
-            sim_time = holder['plant'].mode == 'lockstep'
-            return cls(parameter_overrides=[Parameter('use_sim_time', value=sim_time)])
-        return make
+        return lambda: keep(cls(parameter_overrides=[Parameter('use_sim_time',
+                                                               value=sim_time())]))
 
     def extra_node(make: Callable[[bool], Node]) -> Callable[[], Node]:
-        return lambda: make(holder['plant'].mode == 'lockstep')
+        return lambda: keep(make(sim_time()))
 
-    return [plant, *(loop_node(c) for c in LOOP_NODES), *(extra_node(e) for e in extra)]
+    return [lambda: keep(PlantSim(parameter_overrides=list(plant_overrides))),
+            *(loop_node(c) for c in LOOP_NODES), *(extra_node(e) for e in extra)]
 
 
 DRAIN_S = 0.3

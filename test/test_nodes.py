@@ -16,6 +16,7 @@ from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
 from cip_ros.nodes.common import spin_nodes
 from cip_ros.nodes.controller import ControllerNode
+from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import graph_factories, plant_finished
 
 
@@ -104,3 +105,21 @@ def test_runtime_parameter_changes_are_validated(monkeypatch: pytest.MonkeyPatch
         node.destroy_node()
     finally:
         rclpy.try_shutdown()
+
+
+def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
+    nodes: list[Node] = []
+    probe, graph = _run_graph(monkeypatch, ['-p', 'mode:=realtime', '-p', 'duration_s:=4.0'],
+                              nodes=nodes)
+    plant = graph[0]
+    assert isinstance(plant, PlantSim)
+    stats = plant.cycle_statistics()
+    # Wall-clock scheduling on a shared machine: most cycles, not all, get their command
+    # in time (the benchmark measures the fraction); the pendulum must stay up.
+    assert stats['applied'] + stats['missed'] == 4000
+    assert stats['applied_fraction'] > 0.8
+    _, truth, _ = probe.arrays()
+    assert len(truth) == 4001
+    assert np.max(np.abs(truth[:, 2])) <= 0.125
+    assert np.max(np.abs(truth[-1000:, 2])) < 0.03
+    assert len(plant.latencies_ns) > 0.8 * 4000

@@ -66,7 +66,7 @@ TRUE_STATE = Topic(
 DIAGNOSTICS = Topic(
     '/diagnostics', DIAGNOSTIC_ARRAY, 'every node, each diagnostics_period_s and at once on a '
     'trip or a watchdog stop', 'recorder, monitoring',
-    'one DiagnosticStatus per node (name = the node\'s full name): loop rate, latency, '
+    'one DiagnosticStatus per node (name = the full node name): loop rate, latency, '
     'rejected and dropped counts, armed / tripped / watchdog state (README "Safety")')
 PUSH = Topic(
     'push', FLOAT64, 'a test or an operator', 'plant_sim',

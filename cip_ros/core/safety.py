@@ -28,12 +28,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from enum import Enum, IntEnum
+from enum import IntEnum, StrEnum
 import math
 from typing import Any, NamedTuple
 
 from cip_ros.core.config import ParameterSpec, StepperConfig
-from cip_ros.core.errors import ConfigError
+from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import PlantState
 
 END_STOP_M = 0.5
@@ -63,7 +63,7 @@ SAFETY_SPECS: dict[str, ParameterSpec] = {s.name: s for s in (
           'it arms', low=0.0, low_open=True),
     _spec('safety.arm_on_start', True, '', 'controller: arm on the first state estimate if '
           'that state is safe (false: wait for the arm service)'),
-    _spec('safety.state_timeout_s', 0.05, 's', 'controller (wall clock only): trip when no '
+    _spec('safety.state_timeout_s', 0.2, 's', 'controller (wall clock only): trip when no '
           'state estimate has arrived for this long', low=0.001, high=10.0),
     _spec('safety.soft_limit_m', SOFT_LIMIT_M, 'm', 'cart rail soft limit |x|, inside the '
           'end stops (assumed rail; the paper gives none): the stepper brakes so the cart '
@@ -74,7 +74,7 @@ SAFETY_SPECS: dict[str, ParameterSpec] = {s.name: s for s in (
     _spec('safety.command_timeout_s', 0.01, 's', 'stepper_driver (wall clock only): ramp '
           'to a stop at the acceleration limit when no valid command has come for this '
           'long', low=0.001, high=1.0),
-    _spec('safety.max_input_age_s', 0.05, 's', 'wall clock only: reject input samples '
+    _spec('safety.max_input_age_s', 0.1, 's', 'wall clock only: reject input samples '
           'whose stamp is older than this, or this far in the future', low=0.001,
           high=10.0),
     _spec('safety.stall_timeout_s', 5.0, 's', 'plant_sim lockstep: end the run with an '
@@ -92,6 +92,23 @@ def safety_specs(*names: str) -> list[ParameterSpec]:
         raise ConfigError(f'unknown safety parameter(s) {", ".join(unknown)}; known: '
                           f'{", ".join(SAFETY_SPECS)}')
     return [SAFETY_SPECS[n] for n in names]
+
+
+def check_stamp_order(stamp_ns: int, last_ns: int) -> None:
+    """Raise MessageError when a sample is older than the last one taken (a repeat is not)."""
+    if stamp_ns < last_ns:
+        raise MessageError(f'stamp {stamp_ns} ns is older than the last sample {last_ns} ns')
+
+
+def check_sample_age(stamp_ns: int, now_ns: int, max_age_ns: int) -> None:
+    """Raise MessageError when a wall-clock stamp is too old, or as far in the future."""
+    age = now_ns - stamp_ns
+    if age > max_age_ns:
+        raise MessageError(f'stamp is {age * 1e-9:.3f} s old > safety.max_input_age_s = '
+                           f'{max_age_ns * 1e-9:g} s')
+    if age < -max_age_ns:
+        raise MessageError(f'stamp lies {-age * 1e-9:.3f} s in the future > '
+                           f'safety.max_input_age_s = {max_age_ns * 1e-9:g} s')
 
 
 def braking_distance_m(velocity_m_s: float, deceleration_m_s2: float) -> float:
@@ -233,7 +250,7 @@ class StopRamp:
         return int(n)
 
 
-class ArmState(str, Enum):
+class ArmState(StrEnum):
     """Whether the controller may command the cart."""
 
     ARMED = 'armed'
@@ -253,7 +270,7 @@ class ArmingLimits:
     arm_speed_m_s: float = 0.05
     soft_limit_m: float = SOFT_LIMIT_M
     deceleration_m_s2: float = 20.0
-    state_timeout_s: float = 0.05
+    state_timeout_s: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ('fall_angle_rad', 'arm_angle_rad', 'arm_rate_rad_s', 'arm_speed_m_s',

@@ -69,3 +69,25 @@ def test_experiment_rejects_a_bad_parameter_file(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert 'k_sw = 0.0 must be > 0' in result.stderr
+
+
+def test_recorder_process_leaves_a_complete_bag_on_sigterm(tmp_path: Path) -> None:
+    domain = fresh_domain_id()
+    bag = tmp_path / 'bag'
+    bindir = Path(sys.executable).parent
+    recorder = subprocess.Popen([str(bindir / 'recorder'), '--ros-args', '-p',
+                                 f'bag_path:={bag}'], env=ros_env(domain),
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # The plant waits for both subscribers of its counts: the encoder driver and
+    # the recorder, which subscribes to them only once every other topic is matched.
+    graph = subprocess.run([str(bindir / 'sim_graph'), '--ros-args', '-p', 'duration_s:=2.0',
+                            '-p', 'wait_for_subscribers:=2'], env=ros_env(domain),
+                           capture_output=True, text=True, timeout=120)
+    assert graph.returncode == 0, graph.stdout + graph.stderr
+    recorder.terminate()  # SIGTERM
+    out, _ = recorder.communicate(timeout=30)
+    assert recorder.returncode == 0, out
+    assert (bag / 'metadata.yaml').is_file()
+    run = load_run(bag)
+    for topic in LOOP_TOPICS:
+        assert run.series(topic).count == 2001, topic.name

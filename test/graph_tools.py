@@ -1,30 +1,74 @@
-"""Helpers of the node and graph tests: a probe node, domain isolation, process runs."""
+"""Helpers of the node and graph tests: probe nodes, domain isolation, process runs.
+
+Run as a script, it composes the named nodes in one process, as the fault tests start
+the rig (``python graph_tools.py plant_sim encoder_driver stepper_driver --ros-args ...``).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+import contextlib
 import os
 from pathlib import Path
 import subprocess
 import sys
 import time
+from typing import Any
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 import numpy as np
+import rclpy
 from rclpy.context import Context
+from rclpy.executors import Executor
 from rclpy.node import Node
+from rclpy.task import Future
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
 
+from cip_ros.conversions import msg_to_accel, msg_to_health, msg_to_stepper
+from cip_ros.core.errors import MessageError
+from cip_ros.core.safety import HealthReport
 from cip_ros.nodes.common import RECORDER_QOS
 
 ROOT = Path(__file__).resolve().parents[1]
 _next_domain = [10 + os.getpid() % 50]
 
 
+@contextlib.contextmanager
+def ros_context(domain_id: int) -> Iterator[Context]:
+    """An rclpy context of its own on ``domain_id``."""
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
 def fresh_domain_id() -> int:
     """A ROS_DOMAIN_ID no other test of this session uses."""
     _next_domain[0] += 1
     return 10 + (_next_domain[0] - 10) % 90
+
+
+_next_private = [100 + (os.getpid() * 7) % 120]
+
+
+def private_domain_id() -> int:
+    """A ROS_DOMAIN_ID in 100-229, away from ``fresh_domain_id``'s 10-99.
+
+    Graph tests of other suites may run at the same time on the same network and pick
+    from 10-99; a lock-step graph on a shared domain would take their samples (the
+    same simulated stamps) for its own.
+    """
+    _next_private[0] += 1
+    return 100 + (_next_private[0] - 100) % 130
+
+
+LOCAL_DISCOVERY = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+"""Environment that keeps DDS discovery on this host."""
 
 
 def _ns(msg: JointState | AccelStamped) -> int:
@@ -98,3 +142,197 @@ def stop_all(processes: list[subprocess.Popen[bytes]], timeout: float = 10.0) ->
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+# Fault tests on a running graph ------------------------------------------------------
+
+COMPOSABLE = {
+    'plant_sim': 'cip_ros.nodes.plant_sim:PlantSim',
+    'encoder_driver': 'cip_ros.nodes.encoder_driver:EncoderDriver',
+    'state_estimator': 'cip_ros.nodes.state_estimator:StateEstimator',
+    'controller': 'cip_ros.nodes.controller:ControllerNode',
+    'stepper_driver': 'cip_ros.nodes.stepper_driver:StepperDriverNode',
+}
+
+
+def start_composed(nodes: list[str], args: list[str], domain_id: int,
+                   log: Path) -> subprocess.Popen[bytes]:
+    """Start the named nodes in one process (``python graph_tools.py NODE... --ros-args``)."""
+    handle = log.open('wb')
+    return subprocess.Popen([sys.executable, str(Path(__file__)), *nodes, *args],
+                            env=ros_env(domain_id), stdout=handle, stderr=subprocess.STDOUT)
+
+
+def _compose_main(argv: list[str]) -> int:
+    import importlib
+
+    from cip_ros.nodes.common import spin_nodes
+    from cip_ros.nodes.plant_sim import PlantSim
+
+    cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    classes = []
+    for name in argv[:cut]:
+        module, cls = COMPOSABLE[name].split(':')
+        classes.append(getattr(importlib.import_module(module), cls))
+
+    def finished(nodes: Sequence[Node]) -> Future[bool] | None:
+        plants = [n for n in nodes if isinstance(n, PlantSim)]
+        return plants[0].finished if plants else None
+
+    return spin_nodes(classes, ['graph_tools', *argv[cut:]], until=finished)
+
+
+def spin_until(executor: Executor, condition: Callable[[], bool], timeout_s: float) -> bool:
+    """Spin ``executor`` until ``condition()`` holds or ``timeout_s`` has passed."""
+    never: Future[bool] = Future()
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        left = deadline - time.monotonic()
+        if left <= 0.0:
+            return False
+        executor.spin_until_future_complete(never, timeout_sec=min(0.01, left))
+    return True
+
+
+def spin_for(executor: Executor, seconds: float) -> None:
+    """Process callbacks for ``seconds``."""
+    spin_until(executor, lambda: False, seconds)
+
+
+def call(executor: Executor, future: Future[Any], timeout_s: float = 5.0) -> Any:
+    """Wait for a service or parameter future and return its result."""
+    assert spin_until(executor, future.done, timeout_s), 'no answer in time'
+    return future.result()
+
+
+class FaultProbe(Node):
+    """Watches a running graph: ground truth, commands, pulses, diagnostics; arms, disarms.
+
+    Its encoder/counts subscription (raw, so cheap) is made only by ``open_gate``, once
+    the loop is connected: a plant waiting for it then starts with every node up; the
+    plant counts it only before its first sample, so ``close_gate`` drops it again.
+    ``watch_outputs`` records the stamps of the stepper driver's outputs for a while.
+    Every subscription at 1 kHz costs this process CPU that the loop's processes, on
+    two cores, may then miss.
+    """
+
+    def __init__(self, context: Context) -> None:
+        super().__init__('fault_probe', namespace='/cip', context=context)
+        self.truth: list[tuple[int, float, float, float, float]] = []
+        self.commands: list[tuple[int, int, float]] = []  # stamp, received (wall ns), value
+        self.pulse_stamps: list[int] = []
+        self.applied_stamps: list[int] = []
+        self.reports: list[tuple[int, HealthReport]] = []  # received (wall ns), report
+        self._gate: Any = None
+        self._outputs: list[Any] = []
+        self.create_subscription(JointState, 'ground_truth/state', self._truth, RECORDER_QOS)
+        self.create_subscription(AccelStamped, 'command', self._command, RECORDER_QOS)
+        self.create_subscription(DiagnosticArray, '/diagnostics', self._diagnostics, 100)
+        self.arm_client = self.create_client(Trigger, 'controller/arm')
+        self.disarm_client = self.create_client(Trigger, 'controller/disarm')
+        self.push_pub = self.create_publisher(Float64, 'push', 10)
+
+    def _truth(self, m: JointState) -> None:
+        self.truth.append((_ns(m), m.position[0], m.velocity[0], m.position[1],
+                           m.velocity[1]))
+
+    # Only what a consumer would accept is recorded: a test's own malformed messages on
+    # these topics are not outputs of the graph.
+    def _command(self, m: AccelStamped) -> None:
+        with contextlib.suppress(MessageError):
+            self.commands.append((_ns(m), time.time_ns(), msg_to_accel(m)))
+
+    def _pulses(self, m: JointState) -> None:
+        with contextlib.suppress(MessageError):
+            msg_to_stepper(m)
+            self.pulse_stamps.append(_ns(m))
+
+    def _applied(self, m: AccelStamped) -> None:
+        with contextlib.suppress(MessageError):
+            msg_to_accel(m)
+            self.applied_stamps.append(_ns(m))
+
+    def _diagnostics(self, m: DiagnosticArray) -> None:
+        now = time.time_ns()
+        self.reports.extend((now, r) for r in msg_to_health(m))
+
+    def loop_connected(self) -> bool:
+        """Every loop topic has its publisher and its subscriber, the arm service is up."""
+        topics = ('joint_states', 'state_estimate', 'command', 'stepper/applied_acceleration',
+                  'stepper/command')
+        return (all(self.count_publishers(f'/cip/{t}') >= 1
+                    and self.count_subscribers(f'/cip/{t}') >= 1 + self._own(t) for t in topics)
+                and self.arm_client.service_is_ready())
+
+    def _own(self, topic: str) -> int:
+        name = f'/cip/{topic}'
+        return sum(1 for s in self.subscriptions if s.topic_name == name)
+
+    def open_gate(self) -> None:
+        """Subscribe to encoder/counts: the plant counts this subscriber before it starts."""
+        if self._gate is None:
+            self._gate = self.create_subscription(JointState, 'encoder/counts',
+                                                  lambda data: None, RECORDER_QOS, raw=True)
+
+    def close_gate(self) -> None:
+        """Drop the encoder/counts subscription (once the plant runs)."""
+        if self._gate is not None:
+            self.destroy_subscription(self._gate)
+            self._gate = None
+
+    def watch_outputs(self, on: bool) -> None:
+        """Start or stop recording the stamps of stepper/command and the applied acceleration."""
+        if on and not self._outputs:
+            self._outputs = [
+                self.create_subscription(JointState, 'stepper/command', self._pulses,
+                                         RECORDER_QOS),
+                self.create_subscription(AccelStamped, 'stepper/applied_acceleration',
+                                         self._applied, RECORDER_QOS)]
+        elif not on:
+            for sub in self._outputs:
+                self.destroy_subscription(sub)
+            self._outputs = []
+
+    def outputs_matched(self) -> bool:
+        """The output subscriptions have their publisher."""
+        return bool(self._outputs) and all(s.get_publisher_count() >= 1 for s in self._outputs)
+
+    def report(self, node: str, since_ns: int = 0) -> HealthReport | None:
+        """The newest report of ``node`` (e.g. '/cip/controller'), received after ``since_ns``."""
+        for received, r in reversed(self.reports):
+            if received < since_ns:
+                return None
+            if r.name == node:
+                return r
+        return None
+
+    def truth_array(self) -> np.ndarray:
+        """Ground truth (N, 5): stamp (ns), x, x_dot, theta, theta_dot."""
+        return np.array(self.truth, dtype=float).reshape(-1, 5)
+
+
+def stop_time_s(truth: np.ndarray, since_ns: int) -> float:
+    """Time from ``since_ns`` to the ground-truth sample after which the cart stands still."""
+    after = truth[truth[:, 0] >= since_ns]
+    assert len(after), 'no ground truth after the fault'
+    moving = np.nonzero(after[:, 2] != 0.0)[0]
+    first_still = 0 if len(moving) == 0 else moving[-1] + 1
+    assert first_still < len(after), 'the cart still moved at the last sample'
+    return float((after[first_still, 0] - since_ns) * 1e-9)
+
+
+def fastdds_shm_clean() -> None:
+    """Remove the shared-memory files Fast DDS leaves behind after a SIGKILL (zombies only).
+
+    Runs the ``fastdds shm clean`` logic (a segment goes only when no process holds its
+    lock file); the ``fastdds`` front end itself wants ``psutil`` for other commands.
+    """
+    tools = Path(sys.executable).parents[1] / 'tools' / 'fastdds'
+    if (tools / 'shm' / 'clean.py').is_file():
+        subprocess.run([sys.executable, '-c', 'import sys; sys.path.insert(0, sys.argv[1]); '
+                        'from shm.clean import Clean; Clean().run(False)', str(tools)],
+                       capture_output=True, timeout=30, check=False)
+
+
+if __name__ == '__main__':
+    raise SystemExit(_compose_main(sys.argv[1:]))

@@ -6,8 +6,6 @@ never a fixed sleep: the plant does not start before its subscribers are there.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-import contextlib
 import os
 from pathlib import Path
 import py_compile
@@ -17,11 +15,10 @@ import subprocess
 import sys
 import time
 
-from graph_tools import fresh_domain_id, Probe, ROOT, ros_env, stop_all
+from graph_tools import fresh_domain_id, Probe, ROOT, ros_context, ros_env, stop_all
 import numpy as np
 import pytest
 import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter_client import AsyncParameterClient
 
@@ -60,17 +57,6 @@ def ros2_run(install: Path, executable: str, args: list[str], domain_id: int,
     env['PATH'] = f'{Path(sys.executable).parent}:{env["PATH"]}'
     return subprocess.Popen(['bash', '-c', script, executable, *args], env=env,
                             stdout=handle, stderr=subprocess.STDOUT)
-
-
-@contextlib.contextmanager
-def ros_context(domain_id: int) -> Iterator[Context]:
-    """An rclpy context of its own on ``domain_id``."""
-    context = Context()
-    rclpy.init(context=context, domain_id=domain_id)
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
 
 
 def test_ros2_run_controller_with_alpha(colcon_install: Path, tmp_path: Path) -> None:

@@ -114,10 +114,12 @@ def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     plant = graph[0]
     assert isinstance(plant, PlantSim)
     stats = plant.cycle_statistics()
-    # Wall-clock scheduling on a shared machine: most cycles, not all, get their command
-    # in time (the benchmark measures the fraction); the pendulum must stay up.
-    assert stats['applied'] + stats['missed'] == 4000
-    assert stats['applied_fraction'] > 0.8
+    print(stats)
+    # Wall-clock scheduling on a shared machine: most cycles, not all, get a new command
+    # (the benchmark measures the fractions); the pendulum must stay up.
+    assert stats['applied'] + stats['missed'] == stats['cycles'] == 4000
+    assert stats['in_time'] + stats['late'] == stats['applied']
+    assert stats['applied_fraction'] > 0.9
     _, truth, _ = probe.arrays()
     assert len(truth) == 4001
     assert np.max(np.abs(truth[:, 2])) <= 0.125

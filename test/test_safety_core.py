@@ -49,8 +49,10 @@ def _guarded_step(driver: StepperDriver, rail: RailGuard, position: float,
 def test_braking_distance_and_stop_bound_closed_form() -> None:
     assert braking_distance_m(1.0, 20.0) == pytest.approx(0.025)
     assert braking_distance_m(-0.4, 20.0) == pytest.approx(0.004)
-    # Timeout + v_max / a_max + margin, with the defaults: 0.01 + 0.05 + 0.1 s.
-    assert stop_time_bound_s(0.01, 1.0, 20.0) == pytest.approx(0.16)
+    # Timeout + v_max / a_max + margin, with the defaults: 0.02 + 0.05 + 0.1 s.
+    assert stop_time_bound_s(SAFETY_SPECS['safety.command_timeout_s'].default,
+                             STEPPER.max_velocity_m_s,
+                             STEPPER.max_acceleration_m_s2) == pytest.approx(0.17)
     with pytest.raises(ConfigError, match='must be > 0'):
         braking_distance_m(1.0, 0.0)
 

@@ -71,7 +71,7 @@ SAFETY_SPECS: dict[str, ParameterSpec] = {s.name: s for s in (
           low=0.0, low_open=True),
     _spec('safety.end_stop_m', END_STOP_M, 'm', 'plant_sim: |x| of the rail end stops '
           '(assumed); reaching one is reported as an error', low=0.0, low_open=True),
-    _spec('safety.command_timeout_s', 0.01, 's', 'stepper_driver (wall clock only): ramp '
+    _spec('safety.command_timeout_s', 0.02, 's', 'stepper_driver (wall clock only): ramp '
           'to a stop at the acceleration limit when no valid command has come for this '
           'long', low=0.001, high=1.0),
     _spec('safety.max_input_age_s', 0.1, 's', 'wall clock only: reject input samples '
@@ -123,7 +123,8 @@ def stop_time_bound_s(command_timeout_s: float, max_velocity_m_s: float,
                       margin_s: float = SCHEDULING_MARGIN_S) -> float:
     """Worst-case time from the last command to a standing cart (s).
 
-    The watchdog waits ``command_timeout_s``, then ramps from at most v_max at a_max.
+    The watchdog waits ``command_timeout_s``, then ramps from at most v_max at a_max;
+    ``margin_s`` covers the watchdog's look-up period (5 ms) and process scheduling.
     """
     return command_timeout_s + max_velocity_m_s / max_acceleration_m_s2 + margin_s
 

@@ -11,9 +11,11 @@ start, so a change is refused with a reason rather than accepted and ignored.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
+import gc
 import logging
 import math
 import sys
+import time
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
@@ -37,16 +39,22 @@ from cip_ros.core.errors import CipError, ConfigError
 
 # Loop publishers keep 100 samples (0.1 s) so a reliable recorder that falls behind
 # briefly still gets every message; loop subscribers keep only the newest sample,
-# so a consumer that falls behind acts on the latest one, not a backlog.
+# so a consumer that falls behind acts on the latest one, not a backlog. The
+# publishers are TRANSIENT_LOCAL so that a recorder whose subscription the publisher
+# side discovers a few ms late still receives those samples from the history (volatile
+# loop subscribers ask for no history and never see an old sample).
 LOOP_PUBLISHER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                 history=HistoryPolicy.KEEP_LAST, depth=100,
-                                durability=DurabilityPolicy.VOLATILE)
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
 LOOP_SUBSCRIBER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                  history=HistoryPolicy.KEEP_LAST, depth=1,
                                  durability=DurabilityPolicy.VOLATILE)
 RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                           history=HistoryPolicy.KEEP_LAST, depth=2000,
-                          durability=DurabilityPolicy.VOLATILE)
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+DIAGNOSTICS_RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                                      history=HistoryPolicy.KEEP_LAST, depth=100,
+                                      durability=DurabilityPolicy.VOLATILE)
 
 STEADY_CLOCK = Clock(clock_type=ClockType.STEADY_TIME)
 
@@ -203,6 +211,48 @@ class NodeParameters:
             self._internal = False
 
 
+class ThrottledLog:
+    """Warnings (or errors) from the per-sample path, at most one per key and period.
+
+    rclpy's own ``throttle_duration_sec`` inspects the caller's frame on every call, even
+    a suppressed one: about 150 us here, far too much at 1 kHz. This checks one steady
+    clock reading and formats nothing unless the message goes out; the line then says
+    how many like it were held back.
+    """
+
+    def __init__(self, node: Node, period_s: float = 1.0) -> None:
+        self._logger = node.get_logger()
+        self._period_s = period_s
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def _ready(self, key: str) -> int | None:
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < self._period_s:
+            self._held[key] = self._held.get(key, 0) + 1
+            return None
+        self._last[key] = now
+        return self._held.pop(key, 0)
+
+    @staticmethod
+    def _text(text: str | Callable[[], str], held: int) -> str:
+        message = text() if callable(text) else text
+        return f'{message} (+{held} more since the last report)' if held else message
+
+    def warning(self, key: str, text: str | Callable[[], str]) -> None:
+        """Log ``text`` (a string or a function making it) unless ``key`` spoke recently."""
+        held = self._ready(key)
+        if held is not None:
+            self._logger.warning(self._text(text, held))
+
+    def error(self, key: str, text: str | Callable[[], str]) -> None:
+        """As ``warning``, at error level."""
+        held = self._ready(key)
+        if held is not None:
+            self._logger.error(self._text(text, held))
+
+
 class _RclpyHandler(logging.Handler):
     def __init__(self, node: Node) -> None:
         super().__init__()
@@ -261,6 +311,11 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
     try:
         for factory in factories:
             nodes.append(factory())
+        # Everything made so far lives as long as the process: out of the collector with
+        # it. A full collection of the ~130,000 objects numpy, scipy and control bring
+        # takes about 45 ms here, a pause the 1 kHz loop would feel; frozen, about 0.05 ms.
+        gc.collect()
+        gc.freeze()
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
@@ -274,6 +329,11 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
             code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # A signal can shut the context down while the EventsExecutor waits; it then
+        # raises a bare RuntimeError. A clean stop all the same; anything else is not.
+        if rclpy.ok():
+            raise
     except CipError as err:
         print(f'[FATAL] {err}', file=sys.stderr)
         code = 1

@@ -3,40 +3,59 @@
 Two time modes:
 - ``lockstep``: publishes /clock and advances one sample only when the stepper
   command for the current sample has come back (deterministic, faster than real
-  time; the other nodes run with ``use_sim_time``).
-- ``realtime``: steps on a 1 kHz steady-clock timer, applying the newest stepper
-  command; a sample whose command has not arrived holds the previous step rate and
-  counts as missed.
-Ground truth (the true state) goes out on its own topic for analysis.
+  time; the other nodes run with ``use_sim_time``). Without a command nothing moves:
+  a sample is resent after ``resend_timeout_s``, and once the loop has run, a loop
+  that gives no command for ``safety.stall_timeout_s`` (a tripped controller, a dead
+  node) ends the run with an error (exit code 2).
+- ``realtime``: steps on a 1 kHz steady-clock timer and, like the rig's pulse
+  generator, runs each interval at the newest step rate received: the reply to the
+  sample just ending (in its own cycle), else a late reply to an older sample (applied
+  and counted as late), else nothing new (the previous rate is held and the cycle
+  counted as missed; reported each diagnostics period). A command the stepper driver
+  issues on its own, its watchdog's stop ramp, carries a stamp that is no sample's; it
+  is applied too, and counted as a missed cycle of the loop. The end-to-end latency of
+  every reply (its arrival minus its sample's stamp) is kept and logged at the end.
+Ground truth (the true state) goes out on its own topic for analysis. The rail's end
+stops (``safety.end_stop_m``) are not simulated as a collision: reaching one is
+counted and reported as an error, since the soft limits must stop the cart before.
+``push`` (std_msgs/Float64) adds a change of theta_dot, a push on the pendulum.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 import math
+import statistics
+import time
 from typing import Any
 
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.plant import CartPendulumPlant
+from cip_ros.core.safety import Health, safety_specs
 from cip_ros.core.scenarios import get_scenario
 from cip_ros.core.sensors import Encoders
 from cip_ros.nodes.common import (
     LOOP_PUBLISHER_QOS,
     LOOP_SUBSCRIBER_QOS,
     NodeParameters,
+    percentile,
     route_core_logging,
     spec,
     spin_nodes,
     STEADY_CLOCK,
+    ThrottledLog,
 )
-from cip_ros.topics import ENCODER_COUNTS, STEPPER_COMMAND, TRUE_STATE
+from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
+from cip_ros.topics import ENCODER_COUNTS, PUSH, STEPPER_COMMAND, TRUE_STATE
 
 LOCAL = [
     spec('mode', 'lockstep', '', 'lockstep: advance when the command is back; realtime: '
@@ -50,7 +69,22 @@ LOCAL = [
          'the first sample (the encoder driver, plus a recorder)', low=1),
     spec('resend_timeout_s', 0.25, 's', 'lockstep: resend a sample whose command has not '
          'come back after this long', low=0.001),
+    *safety_specs('safety.end_stop_m', 'safety.stall_timeout_s', 'diagnostics_period_s'),
 ]
+
+
+MISSED_WARN_FRACTION = 0.05
+"""Real time: the status turns WARN (and a warning is logged) when at least this share of
+a period's samples got no command in time; below it the count is only reported."""
+
+
+class PushablePlant(CartPendulumPlant):
+    """The core plant plus a push on the pendulum (simulation only)."""
+
+    def push(self, rate_change_rad_s: float) -> None:
+        """Add ``rate_change_rad_s`` to theta_dot before the next sample."""
+        theta, rate = self._theta
+        self._theta = (theta, rate + rate_change_rad_s)
 
 
 class PlantSim(Node):
@@ -59,8 +93,10 @@ class PlantSim(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('plant_sim', namespace=kwargs.pop('namespace', '/cip'), **kwargs)
         route_core_logging(self)
+        self.log = ThrottledLog(self)
+        # Nothing here can change on a running simulation.
         self.params = NodeParameters(self, ('top', 'plant', 'stepper', 'encoder'), LOCAL,
-                                     check=self._check)
+                                     check=self._check, read_only=True)
         config, values = self.params.config, self.params.values
         self.mode: str = values['mode']
         scenario = get_scenario(values['scenario'], values['scenario_file'] or None)
@@ -68,18 +104,37 @@ class PlantSim(Node):
         self.dt_ns = int(round(1e9 / config.sample_rate_hz))
         self.samples = (-1 if duration < 0 else
                         int(round(duration * config.sample_rate_hz)) + 1)
-        self.plant = CartPendulumPlant(config.plant, config.stepper, config.dt_s,
-                                       scenario.initial_state)
+        self.plant = PushablePlant(config.plant, config.stepper, config.dt_s,
+                                   scenario.initial_state)
         self.encoders = Encoders(config.encoder)
         self.finished: Future[bool] = Future()
-        self.applied_samples = 0
+        self.monitor = LoopMonitor(self.mode == 'realtime')
+        self.applied_samples = 0  # cycles that ran at a new command of the loop
+        self.in_time_samples = 0  # ... which answered the sample just ending
         self.missed_samples = 0
+        self.late_commands = 0  # applied replies to an older sample
+        self.superseded_commands = 0  # replies overtaken by a newer one before a tick
+        self.unsolicited_commands = 0
+        self.overruns = 0
+        self.resent_samples = 0
+        self.end_stop_hits = 0
         self.rejected_messages = 0
-        self.latencies_ns: list[int] = []
+        self.stalled = False
+        self.latencies_ns: list[int] = []  # real time: arrival - sample stamp, per reply
+        self._end_stop_m = float(values['safety.end_stop_m'])
         self._last_command: tuple[int, float, int] | None = None  # stamp, rate, total
+        self._received = 0  # commands received; realtime applies the newest
+        self._applied_received = 0
+        # Real time: stamps of the last 0.5 s of samples, to tell a late reply (dropped)
+        # from a command the stepper driver issued on its own (applied).
+        self._recent: deque[int] = deque(maxlen=max(2, int(0.5 * config.sample_rate_hz)))
+        self._recent_set: set[int] = set()
+        self._window_missed = 0
+        self._window_applied = 0
         self._rate_hz = 0.0
         self._stamp_ns = 0
         self._sent_at_ns = 0
+        self._sample_since_ns = 0
         self._started = False
         self._truth_msg: JointState | None = None
         self._counts_msg: JointState | None = None
@@ -91,6 +146,9 @@ class PlantSim(Node):
         self.clock_pub = self.create_publisher(Clock, '/clock', 10)
         self.create_subscription(JointState, STEPPER_COMMAND.name, self._on_command,
                                  LOOP_SUBSCRIBER_QOS)
+        self.create_subscription(Float64, PUSH.name, self._on_push, 10)
+        self.diagnostics = NodeDiagnostics(self, values['diagnostics_period_s'], self.monitor,
+                                           self._health)
         if self.mode == 'lockstep':
             self._timer = self.create_timer(0.01, self._lockstep_watch, clock=STEADY_CLOCK)
         else:
@@ -111,7 +169,7 @@ class PlantSim(Node):
             'wait_for_subscribers'] and self.count_publishers(self.resolve_topic_name(
                 STEPPER_COMMAND.name)) >= 1)
 
-    def _publish_sample(self) -> None:
+    def _publish_sample(self, resend: bool = False) -> None:
         stamp = conv.ns_to_stamp(self._stamp_ns)
         state = self.plant.state
         if self.mode == 'lockstep':
@@ -122,31 +180,54 @@ class PlantSim(Node):
         self.truth_pub.publish(self._truth_msg)
         self.counts_pub.publish(self._counts_msg)
         self._sent_at_ns = STEADY_CLOCK.now().nanoseconds
+        if not resend:
+            self._sample_since_ns = self._sent_at_ns
+        end = self._end_stop_m
+        if not -end < state[0] < end:
+            self._at_end_stop(state[0])
+
+    def _at_end_stop(self, x_m: float) -> None:
+        self.end_stop_hits += 1
+        if self.end_stop_hits == 1:
+            self.diagnostics.publish()
+        self.log.error('end stop', lambda: f'cart at the end stop: x = {x_m:.4f} m, |x| >= '
+                                           f'safety.end_stop_m = {self._end_stop_m:g} m')
 
     def _done(self) -> bool:
         if self.samples >= 0 and self.plant.sample >= self.samples - 1:
             self._timer.cancel()
             if not self.finished.done():
-                self.get_logger().info(
-                    f'finished {self.plant.sample + 1} samples: {self.applied_samples} '
-                    f'commands applied, {self.missed_samples} missed')
+                self.get_logger().info(self.summary())
                 self.finished.set_result(True)
             return True
         return False
+
+    def _reject(self, what: str, err: MessageError) -> None:
+        self.rejected_messages += 1
+        self.log.warning(what, lambda: f'rejected {what}: {err}')
+
+    def _on_push(self, msg: Float64) -> None:
+        try:
+            change = conv.msg_to_push(msg)
+        except MessageError as err:
+            self._reject('push', err)
+            return
+        self.plant.push(change)
+        self.get_logger().info(f'pendulum pushed: theta_dot += {change:g} rad/s')
 
     def _on_command(self, msg: JointState) -> None:
         try:
             rate, total = conv.msg_to_stepper(msg)
         except MessageError as err:
-            self.rejected_messages += 1
-            self.get_logger().warning(f'rejected stepper command: {err}',
-                                      throttle_duration_sec=1.0)
+            self._reject('stepper command', err)
             return
         stamp = conv.stamp_to_ns(msg.header.stamp)
         if self.mode == 'realtime':
-            if stamp == self._stamp_ns:
-                self.latencies_ns.append(self.get_clock().now().nanoseconds - stamp)
+            if stamp in self._recent_set:  # a reply to a sample (in time or late)
+                self.latencies_ns.append(time.time_ns() - stamp)
+                self.monitor.output(stamp)
             self._last_command = (stamp, rate, total)
+            self._received += 1
             return
         if not self._started or stamp != self._stamp_ns or self.finished.done():
             return  # a stale or repeated reply
@@ -154,6 +235,8 @@ class PlantSim(Node):
             return
         self.plant.advance(rate, total)
         self.applied_samples += 1
+        self.in_time_samples += 1
+        self.monitor.output(stamp)
         self._stamp_ns = self.plant.sample * self.dt_ns
         self._publish_sample()
 
@@ -164,15 +247,34 @@ class PlantSim(Node):
                 self._started = True
                 self._publish_sample()
             return
-        waited = (STEADY_CLOCK.now().nanoseconds - self._sent_at_ns) * 1e-9
-        if waited > self.params.values['resend_timeout_s'] and not self.finished.done():
-            self.get_logger().warning(
-                f'no command for sample {self.plant.sample} after {waited:.3f} s: resending',
-                throttle_duration_sec=1.0)
-            self._publish_sample()
+        if self.finished.done():
+            return
+        now = STEADY_CLOCK.now().nanoseconds
+        stalled_s = (now - self._sample_since_ns) * 1e-9
+        stall = self.params.values['safety.stall_timeout_s']
+        if self.applied_samples > 0 and stall > 0.0 and stalled_s > stall:
+            self._stall(stalled_s)
+            return
+        waited = (now - self._sent_at_ns) * 1e-9
+        if waited > self.params.values['resend_timeout_s']:
+            self.resent_samples += 1
+            self.log.warning('resend', lambda: f'no command for sample {self.plant.sample} '
+                                               f'after {stalled_s:.3f} s: resending')
+            self._publish_sample(resend=True)
+
+    def _stall(self, waited_s: float) -> None:
+        self.stalled = True
+        self._timer.cancel()
+        self.get_logger().error(
+            f'loop stalled at sample {self.plant.sample}: no stepper command for '
+            f'{waited_s:.3f} s > safety.stall_timeout_s (a tripped or disarmed controller, '
+            f'or a node down); ending the run')
+        self.diagnostics.publish()
+        self.finished.set_result(False)
 
     # Real time ---------------------------------------------------------------------
     def _realtime_tick(self) -> None:
+        now_ns = self.get_clock().now().nanoseconds
         if not self._started:
             if not self._ready():
                 return
@@ -181,23 +283,98 @@ class PlantSim(Node):
             if self._done():
                 return
             command = self._last_command
-            if command is not None and command[0] == self._stamp_ns:
-                _, self._rate_hz, total = command
-                self.applied_samples += 1
+            if command is not None and self._received != self._applied_received:
+                # The newest command since the last tick sets the rate of this interval.
+                stamp, self._rate_hz, total = command
+                self.superseded_commands += self._received - self._applied_received - 1
+                self._applied_received = self._received
+                if stamp == self._stamp_ns:
+                    self.applied_samples += 1
+                    self.in_time_samples += 1
+                elif stamp in self._recent_set:
+                    self.applied_samples += 1
+                    self.late_commands += 1
+                else:  # the stepper driver's own (watchdog stop ramp): the loop is silent
+                    self.unsolicited_commands += 1
+                    self.missed_samples += 1
             else:
-                # Late or lost: the pulse generator keeps its previous rate.
+                # Nothing new: the pulse generator keeps its previous rate.
                 total = self.plant.total_microsteps + int(round(self._rate_hz
                                                                 * self.plant.dt_s))
                 self.missed_samples += 1
             self.plant.advance(self._rate_hz, total)
-        self._stamp_ns = self.get_clock().now().nanoseconds
+            if now_ns - self._stamp_ns > self.dt_ns + self.dt_ns // 2:
+                self.overruns += 1
+        self._stamp_ns = now_ns
+        recent = self._recent
+        if len(recent) == recent.maxlen:
+            self._recent_set.discard(recent[0])
+        recent.append(now_ns)
+        self._recent_set.add(now_ns)
         self._publish_sample()
 
     def cycle_statistics(self) -> dict[str, float]:
-        """Applied and missed samples so far (real time: commands in time)."""
+        """Cycles so far: applied (in time + late) and missed, with fractions.
+
+        Lock-step applies every sample's own reply (all in time). The latencies (ms)
+        are those of real time's replies, ``nan`` without any.
+        """
         total = self.applied_samples + self.missed_samples
-        return {'applied': self.applied_samples, 'missed': self.missed_samples,
-                'applied_fraction': self.applied_samples / total if total else math.nan}
+        latencies = [v * 1e-6 for v in self.latencies_ns]
+        return {'cycles': total, 'applied': self.applied_samples,
+                'in_time': self.in_time_samples, 'late': self.late_commands,
+                'missed': self.missed_samples, 'superseded': self.superseded_commands,
+                'applied_fraction': self.applied_samples / total if total else math.nan,
+                'in_time_fraction': self.in_time_samples / total if total else math.nan,
+                'latency_median_ms': statistics.median(latencies) if latencies else math.nan,
+                'latency_p99_ms': percentile(latencies, 99.0) if latencies else math.nan}
+
+    def summary(self) -> str:
+        """The closing log line: samples, cycles applied / missed, end-to-end latency."""
+        st = self.cycle_statistics()
+        text = (f'finished {self.plant.sample + 1} samples: {st["applied"]} commands '
+                f'applied, {st["missed"]} missed')
+        if self.mode == 'realtime':
+            text += (f' ({st["in_time"]} in their own cycle, {st["late"]} late, '
+                     f'{st["superseded"]} superseded); end-to-end latency median '
+                     f'{st["latency_median_ms"]:.3f} ms, p99 {st["latency_p99_ms"]:.3f} ms '
+                     f'over {len(self.latencies_ns)} replies')
+        return text
+
+    # Diagnostics ---------------------------------------------------------------------
+    def _health(self) -> NodeStatus:
+        missed = self.missed_samples - self._window_missed
+        ticks = missed + self.applied_samples - self._window_applied
+        self._window_missed, self._window_applied = self.missed_samples, self.applied_samples
+        level, message = Health.OK, f'{self.mode}: running'
+        if not self._started:
+            message = f'{self.mode}: waiting for the graph'
+        elif self.finished.done():
+            message = f'{self.mode}: finished'
+        if self.mode == 'realtime' and ticks and missed >= MISSED_WARN_FRACTION * ticks:
+            level = Health.WARN
+            message = (f'realtime: the loop missed {missed} of {ticks} samples in the last '
+                       f'period')
+            self.get_logger().warning(f'{message} (no stepper command in time)')
+        if self.stalled:
+            level = Health.ERROR
+            message = f'lockstep: loop stalled at sample {self.plant.sample}'
+        if self.end_stop_hits:
+            level = Health.ERROR
+            message = f'cart reached the end stop ({self.end_stop_hits} samples)'
+        state = self.plant.state
+        return level, message, [
+            ('mode', self.mode), ('sample', self.plant.sample),
+            ('applied_samples', self.applied_samples), ('missed_samples', self.missed_samples),
+            ('missed_last_period', missed), ('in_time_samples', self.in_time_samples),
+            ('late_commands', self.late_commands),
+            ('superseded_commands', self.superseded_commands),
+            ('unsolicited_commands', self.unsolicited_commands),
+            ('overruns', self.overruns), ('resent_samples', self.resent_samples),
+            ('stalled', self.stalled), ('end_stop_hits', self.end_stop_hits),
+            ('cart_position_m', state[0]), ('pendulum_angle_rad', state[2]),
+            ('rejected_messages', self.rejected_messages),
+            ('dropped_samples', self.missed_samples)]
 
 
 def main(args: list[str] | None = None) -> int:
@@ -213,5 +390,3 @@ def _finished(nodes: Sequence[Node]) -> Future[bool]:
 
 if __name__ == '__main__':
     raise SystemExit(main())
-
-

@@ -8,7 +8,14 @@ a SIGKILL (the ``repair`` command makes the rest readable).
 The recorder subscribes to ``encoder/counts`` last, once its other subscriptions
 have matched their publishers: a plant waiting for two subscribers of its counts
 (the encoder driver and the recorder) therefore starts only when every recorded
-topic is connected, and the first sample is in the bag.
+topic is connected, and the first sample is in the bag. Matching is seen from the
+recorder's side only; a publisher in another process may discover the recorder's
+subscription some ms later. The loop publishers are therefore TRANSIENT_LOCAL with
+100 samples of history, and the recorder asks for that history: whatever it missed
+while the match completed arrives then. A volatile publisher on a loop topic (e.g.
+``ros2 topic pub`` without ``--qos-durability transient_local``) does not match such a
+subscription (rclpy logs the incompatible QoS); ``durability:=volatile`` records it,
+at the price of that start-up gap.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import JointState
 
@@ -29,6 +37,7 @@ from cip_ros.bags import BagWriter, qos_profile_yaml
 from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError
 from cip_ros.nodes.common import (
+    DIAGNOSTICS_RECORDER_QOS,
     LOOP_PUBLISHER_QOS,
     NodeParameters,
     RECORDER_QOS,
@@ -57,6 +66,10 @@ LOCAL = [
     spec('metadata_json', '{}', '', 'run description stored in the bag (JSON object: '
          'controller_type, alpha, scenario, mode, ...)'),
     spec('record_diagnostics', True, '', 'also record /diagnostics'),
+    spec('durability', 'transient_local', '', 'durability of the loop-topic subscriptions: '
+         'transient_local also gets the samples published before the match completed, '
+         'but matches only transient-local publishers (all cip_ros nodes); volatile '
+         'matches any publisher', choices=('transient_local', 'volatile')),
     spec('match_timeout_s', 10.0, 's', 'how long to wait for every recorded topic to have '
          'a publisher before recording encoder/counts anyway', low=0.0),
 ]
@@ -86,15 +99,23 @@ class Recorder(Node):
                              flush_period_s=values['flush_period_s'])
         self.bag.open()
         self.bag.set_metadata(_metadata(values['metadata_json']))
-        qos = qos_profile_yaml(reliability='reliable', durability='volatile',
-                               depth=LOOP_PUBLISHER_QOS.depth)
+        qos = qos_profile_yaml(
+            reliability=LOOP_PUBLISHER_QOS.reliability.name.lower(),
+            durability=LOOP_PUBLISHER_QOS.durability.name.lower(),
+            depth=LOOP_PUBLISHER_QOS.depth)
+        self._loop_qos = RECORDER_QOS if values['durability'] == 'transient_local' else (
+            QoSProfile(reliability=RECORDER_QOS.reliability, history=RECORDER_QOS.history,
+                       depth=RECORDER_QOS.depth, durability=DurabilityPolicy.VOLATILE))
         topics = [(self.resolve_topic_name(t.name), t.msgtype) for t in LOOP_TOPICS]
         if values['record_diagnostics']:
             topics.append(('/diagnostics', DIAGNOSTIC_ARRAY))
         gate = self.resolve_topic_name(ENCODER_COUNTS.name)
         self._subs: dict[str, Subscription[Any]] = {}
+        diagnostics_qos = qos_profile_yaml(reliability='reliable', durability='volatile',
+                                           depth=10)
         for name, msgtype in topics:
-            self.bag.add_topic(name, msgtype, qos)
+            self.bag.add_topic(name, msgtype,
+                               diagnostics_qos if msgtype == DIAGNOSTIC_ARRAY else qos)
         self._pending = [(n, m) for n, m in topics if n == gate]
         for name, msgtype in topics:
             if name != gate:
@@ -115,8 +136,10 @@ class Recorder(Node):
         def write(data: bytes) -> None:
             bag.write(name, time.time_ns(), data)
 
+        # /diagnostics publishers are volatile: a transient-local reader would not match.
+        qos = DIAGNOSTICS_RECORDER_QOS if msgtype == DIAGNOSTIC_ARRAY else self._loop_qos
         self._subs[name] = self.create_subscription(MESSAGE_CLASSES[msgtype], name, write,
-                                                    RECORDER_QOS, raw=True)
+                                                    qos, raw=True)
 
     def _open_gate(self) -> None:
         unmatched = [n for n, s in self._subs.items() if s.get_publisher_count() == 0

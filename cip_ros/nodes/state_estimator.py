@@ -4,10 +4,16 @@ The estimator fuses sample k's positions with the acceleration the stepper appli
 at sample k-1. With ``input_sync: wait`` (the default under ``use_sim_time``) it
 holds sample k until that acceleration has arrived, so a lock-step run is
 deterministic; with ``latest`` (real time) it uses the newest acceleration it has.
+
+Inputs with non-finite values, wrong joint names or lengths, stamps older than the
+last sample, or (wall clock only) stamps older than ``safety.max_input_age_s`` are
+rejected and counted; no estimate goes out for them, so the controller, starved,
+stops commanding.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from builtin_interfaces.msg import Time
@@ -20,6 +26,7 @@ from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.estimation import make_estimator
 from cip_ros.core.records import JointPositions
+from cip_ros.core.safety import check_sample_age, check_stamp_order, Health, safety_specs
 from cip_ros.nodes.common import (
     LOOP_PUBLISHER_QOS,
     LOOP_SUBSCRIBER_QOS,
@@ -27,12 +34,17 @@ from cip_ros.nodes.common import (
     route_core_logging,
     spec,
     spin_nodes,
+    ThrottledLog,
+    uses_sim_time,
 )
+from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
 from cip_ros.topics import APPLIED_ACCELERATION, JOINT_POSITIONS, STATE_ESTIMATE
 
 LOCAL = [spec('input_sync', 'auto', '', 'wait: hold a sample until the previous applied '
               'acceleration is in; latest: use the newest; auto: wait under use_sim_time',
-              choices=('auto', 'wait', 'latest'))]
+              choices=('auto', 'wait', 'latest')),
+         *safety_specs('safety.max_input_age_s', 'diagnostics_period_s')]
+READ_ONLY = ('sample_rate_hz', 'diagnostics_period_s')
 
 
 class StateEstimator(Node):
@@ -42,10 +54,15 @@ class StateEstimator(Node):
         super().__init__('state_estimator', namespace=kwargs.pop('namespace', '/cip'),
                          **kwargs)
         route_core_logging(self)
+        self.log = ThrottledLog(self)
         self.params = NodeParameters(self, ('top', 'model', 'estimator', 'encoder'), LOCAL,
-                                     check=self._check, on_change=self._rebuild)
+                                     check=self._check, on_change=self._rebuild,
+                                     read_only=READ_ONLY)
+        self.wall_clock = not uses_sim_time(self)
         self._build(self.params.config)
+        self.monitor = LoopMonitor(self.wall_clock)
         self.rejected_messages = 0
+        self.dropped_samples = 0
         self._last_stamp_ns = -1
         self._last_msg: JointState | None = None
         self._applied = (-1, 0.0)  # stamp of the sample it was applied at, value
@@ -55,6 +72,8 @@ class StateEstimator(Node):
                                  LOOP_SUBSCRIBER_QOS)
         self.create_subscription(AccelStamped, APPLIED_ACCELERATION.name, self._on_applied,
                                  LOOP_SUBSCRIBER_QOS)
+        self.diagnostics = NodeDiagnostics(self, self.params.values['diagnostics_period_s'],
+                                           self.monitor, self._health)
 
     @staticmethod
     def _check(config: Config, values: dict[str, Any]) -> None:
@@ -64,6 +83,7 @@ class StateEstimator(Node):
         self.estimator = make_estimator(config.model, config.estimator, config.encoder,
                                         config.dt_s)
         self.waits_for_input = self._waits_for_input()
+        self._max_age_ns = int(round(self.params.values['safety.max_input_age_s'] * 1e9))
 
     def _rebuild(self, config: Config, values: dict[str, Any]) -> None:
         self._build(config)
@@ -72,41 +92,44 @@ class StateEstimator(Node):
     def _waits_for_input(self) -> bool:
         sync = str(self.params.values['input_sync'])
         if sync == 'auto':
-            return self.get_parameter('use_sim_time').value is True
+            return not self.wall_clock
         return sync == 'wait'
 
     def _reject(self, what: str, err: Exception) -> None:
         self.rejected_messages += 1
-        self.get_logger().warning(f'rejected {what}: {err}', throttle_duration_sec=1.0)
+        self.log.warning(what, lambda: f'rejected {what}: {err}')
 
     def _on_applied(self, msg: AccelStamped) -> None:
+        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         try:
             value = conv.msg_to_accel(msg)
+            check_stamp_order(stamp_ns, self._applied[0])
         except MessageError as err:
             self._reject('applied acceleration', err)
             return
-        self._applied = (conv.stamp_to_ns(msg.header.stamp), value)
+        self._applied = (stamp_ns, value)
         pending = self._pending
-        if pending is not None and self._applied[0] == self._last_stamp_ns:
+        if pending is not None and stamp_ns == self._last_stamp_ns:
             self._pending = None
             self._estimate(*pending)
 
     def _on_positions(self, msg: JointState) -> None:
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
-        if stamp_ns == self._last_stamp_ns and self._last_msg is not None:
-            self.pub.publish(self._last_msg)  # a resent sample: repeat, do not re-filter
-            return
-        if stamp_ns < self._last_stamp_ns:
-            self._reject('joint positions', MessageError(
-                f'stamp {stamp_ns} ns is older than the last sample {self._last_stamp_ns} ns'))
-            return
         try:
             positions = conv.msg_to_positions(msg)
+            check_stamp_order(stamp_ns, self._last_stamp_ns)
+            if self.wall_clock:
+                check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
         except MessageError as err:
             self._reject('joint positions', err)
             return
+        if stamp_ns == self._last_stamp_ns and self._last_msg is not None:
+            self.pub.publish(self._last_msg)  # a resent sample: repeat, do not re-filter
+            return
         first = self._last_stamp_ns < 0
         if not first and self.waits_for_input and self._applied[0] != self._last_stamp_ns:
+            if self._pending is not None:
+                self.dropped_samples += 1  # superseded before its input came
             self._pending = (msg.header.stamp, positions)
             return
         self._estimate(msg.header.stamp, positions)
@@ -114,9 +137,23 @@ class StateEstimator(Node):
     def _estimate(self, stamp: Time, positions: JointPositions) -> None:
         first = self._last_stamp_ns < 0
         state = self.estimator.update(positions, 0.0 if first else self._applied[1])
-        self._last_stamp_ns = conv.stamp_to_ns(stamp)
+        stamp_ns = conv.stamp_to_ns(stamp)
+        self._last_stamp_ns = stamp_ns
         self._last_msg = conv.state_to_msg(state, stamp, self._last_msg)
         self.pub.publish(self._last_msg)
+        self.monitor.output(stamp_ns)
+
+    def _health(self) -> NodeStatus:
+        waiting = self._pending is not None
+        level = Health.OK
+        message = 'waiting for the applied acceleration' if waiting else 'estimating'
+        if self._last_stamp_ns < 0:
+            message = 'waiting for the first sample'
+        return level, message, [
+            ('estimator_type', self.params.config.estimator.estimator_type),
+            ('waits_for_input', self.waits_for_input),
+            ('rejected_messages', self.rejected_messages),
+            ('dropped_samples', self.dropped_samples)]
 
 
 def main(args: list[str] | None = None) -> int:

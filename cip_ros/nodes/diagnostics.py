@@ -1,0 +1,119 @@
+"""The /diagnostics status of a cip_ros node: loop counters, latency, one slow timer.
+
+Per sample a node only counts (``LoopMonitor.output``: one addition, plus one clock
+read on a wall clock); everything else happens in the status timer, every
+``diagnostics_period_s`` (1 s by default) and at once when the node's safety state
+changes (a trip, a watchdog stop). Each status carries, besides the node's own keys:
+
+``loop_rate_hz``
+    Outputs per second over the last period (steady clock).
+``latency_median_ms``, ``latency_max_ms``
+    Wall-clock time from the input's stamp (the encoder sample) to the output, over
+    the last period; ``n/a`` under use_sim_time, where stamps are simulated time.
+``period_s``
+    Length of the window the two above cover.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+import math
+import time
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+
+from cip_ros import conversions as conv
+from cip_ros.core.safety import Health, HealthReport
+from cip_ros.nodes.common import percentile, STEADY_CLOCK
+from cip_ros.topics import DIAGNOSTICS
+
+HARDWARE_ID = 'cip_ros'
+
+NodeStatus = tuple[Health, str, Sequence[tuple[str, Any]]]
+"""What a node reports: level, one-line summary, its own key-value pairs."""
+
+
+def format_value(value: Any) -> str:
+    """A diagnostics value as text: booleans as true/false, floats to 6 digits."""
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        return 'nan' if math.isnan(value) else f'{value:.6g}'
+    return str(value)
+
+
+class LoopMonitor:
+    """Counts a node's outputs and, on a wall clock, their latency from the input stamp."""
+
+    def __init__(self, wall_clock: bool) -> None:
+        self.wall_clock = wall_clock
+        self.outputs = 0
+        self._latencies_ns: list[int] = []
+        self._window_outputs = 0
+        self._window_start_ns = time.monotonic_ns()
+
+    def output(self, stamp_ns: int) -> None:
+        """One output derived from the input stamped ``stamp_ns``."""
+        self.outputs += 1
+        if self.wall_clock:
+            self._latencies_ns.append(time.time_ns() - stamp_ns)
+
+    def window(self) -> list[tuple[str, Any]]:
+        """Rate and latency since the last call, then start a new window."""
+        now = time.monotonic_ns()
+        period_s = max((now - self._window_start_ns) * 1e-9, 1e-9)
+        rate = (self.outputs - self._window_outputs) / period_s
+        latencies = self._latencies_ns
+        self._latencies_ns = []
+        self._window_outputs = self.outputs
+        self._window_start_ns = now
+        if not self.wall_clock:
+            median: Any = 'n/a'
+            worst: Any = 'n/a'
+        elif latencies:
+            median = percentile([v * 1e-6 for v in latencies], 50.0)
+            worst = max(latencies) * 1e-6
+        else:
+            median = worst = math.nan
+        return [('loop_rate_hz', rate), ('latency_median_ms', median),
+                ('latency_max_ms', worst), ('period_s', period_s)]
+
+
+class NodeDiagnostics:
+    """Publishes one node's status on /diagnostics every period and on demand.
+
+    Parameters
+    ----------
+    node : Node
+    period_s : float
+        Status period (s, steady clock).
+    monitor : LoopMonitor
+        The node's output counter.
+    collect : callable
+        Returns the node's (level, message, own key-value pairs).
+    """
+
+    def __init__(self, node: Node, period_s: float, monitor: LoopMonitor,
+                 collect: Callable[[], NodeStatus]) -> None:
+        self._node = node
+        self._name = node.get_fully_qualified_name()
+        self._monitor = monitor
+        self._collect = collect
+        self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS.name, 10)
+        self._timer = node.create_timer(period_s, self.publish, clock=STEADY_CLOCK)
+        self.last: HealthReport | None = None
+
+    def report(self) -> HealthReport:
+        """The node's status now (starts a new rate and latency window)."""
+        level, message, own = self._collect()
+        values = [*self._monitor.window(), *own]
+        return HealthReport(self._name, level, message, HARDWARE_ID,
+                            tuple((k, format_value(v)) for k, v in values))
+
+    def publish(self) -> None:
+        """Publish the status now."""
+        self.last = self.report()
+        stamp = self._node.get_clock().now().to_msg()
+        self._pub.publish(conv.health_to_msg([self.last], stamp))

@@ -4,9 +4,10 @@
 
 1. lock-step, composed (sim_graph layout): the 50 s stabilisation scenario; speed
    factor = simulated time / wall time from the first sample to the last.
-2. real time, composed: commands applied in time (fraction of 1 ms cycles),
-   end-to-end latency measured at the plant (encoder sample stamp -> stepper command
-   received), CPU cores used by the process during the run.
+2. real time, composed: the fraction of 1 ms cycles that ran at a new command
+   (``applied``), and of those that ran at the reply to their own sample
+   (``in_time``), end-to-end latency measured at the plant (encoder sample stamp ->
+   stepper command received, every reply), CPU cores used by the process during the run.
 3. real time, five processes (as ``ros2 run`` starts them): the same figures, CPU
    summed over the five processes.
 Each run uses its own ROS_DOMAIN_ID.
@@ -26,7 +27,7 @@ import time
 
 from rclpy.node import Node
 
-from cip_ros.nodes.common import percentile, spin_nodes
+from cip_ros.nodes.common import spin_nodes
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import graph_factories, plant_finished
 
@@ -71,10 +72,10 @@ def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
     assert isinstance(node, PlantSim)
     wall = marks['end'] - marks['start']
     stats = node.cycle_statistics()
-    lat = [v * 1e-6 for v in node.latencies_ns]
     return {'wall_s': wall, 'speed_x': seconds / wall, 'applied': stats['applied_fraction'],
-            'latency_median_ms': statistics.median(lat) if lat else float('nan'),
-            'latency_p99_ms': percentile(lat, 99.0),
+            'in_time': stats['in_time_fraction'],
+            'latency_median_ms': stats['latency_median_ms'],
+            'latency_p99_ms': stats['latency_p99_ms'],
             'cpu_cores': (marks['cpu1'] - marks['cpu0']) / wall}
 
 
@@ -113,11 +114,11 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
     for p in procs:
         p.wait(timeout=20)
     text = plant_log.read_text()
-    m = re.search(r'(\d+) commands applied, (\d+) missed', text)
+    m = re.search(r'(\d+) commands applied, (\d+) missed \((\d+) in their own cycle', text)
     lat = re.search(r'end-to-end latency median ([\d.]+) ms, p99 ([\d.]+) ms', text)
     assert m is not None, text
-    applied, missed = int(m.group(1)), int(m.group(2))
-    return {'applied': applied / (applied + missed),
+    applied, missed, in_time = int(m.group(1)), int(m.group(2)), int(m.group(3))
+    return {'applied': applied / (applied + missed), 'in_time': in_time / (applied + missed),
             'latency_median_ms': float(lat.group(1)) if lat else float('nan'),
             'latency_p99_ms': float(lat.group(2)) if lat else float('nan'),
             'cpu_cores': (cpu1 - cpu0) / (t1 - t0)}
@@ -150,8 +151,8 @@ def main() -> None:
         rows = [composed('realtime', args.seconds, domain + 10 + i) for i in range(args.runs)]
         _print(f'real time, composed, {args.seconds:g} s (targets: applied >= 0.995, '
                'latency median <= 0.5 ms, p99 <= 1 ms, cpu_cores <= 0.6)',
-               [{k: r[k] for k in ('applied', 'latency_median_ms', 'latency_p99_ms',
-                                   'cpu_cores')} for r in rows])
+               [{k: r[k] for k in ('applied', 'in_time', 'latency_median_ms',
+                                   'latency_p99_ms', 'cpu_cores')} for r in rows])
     if 'five' in only:
         rows = [five_processes(args.seconds, domain + 20 + i, logdir) for i in range(args.runs)]
         _print(f'real time, five processes, {args.seconds:g} s (targets: applied >= 0.98, '

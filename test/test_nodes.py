@@ -10,8 +10,11 @@ import numpy as np
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
 
+from cip_ros import conversions as conv
 from cip_ros.core.config import Config
+from cip_ros.core.records import StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
 from cip_ros.nodes.common import spin_nodes
@@ -125,3 +128,64 @@ def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     assert np.max(np.abs(truth[:, 2])) <= 0.125
     assert np.max(np.abs(truth[-1000:, 2])) < 0.03
     assert len(plant.latencies_ns) > 0.8 * 4000
+
+
+class _StepperStub(Node):
+    """Answers each encoder sample at a constant step rate, at once or one sample late.
+
+    ``late``: the reply to sample k goes out when sample k + 1 arrives, so it reaches the
+    plant after the tick that ended sample k, always (an extreme of the five-process
+    layout). Each reply issues ``RATE_HZ * dt`` more microsteps.
+    """
+
+    RATE_HZ = 2000.0
+
+    def __init__(self, late: bool) -> None:
+        super().__init__('stepper_stub', namespace='/cip')
+        self.late = late
+        self.total = 0
+        self._held: int | None = None
+        self.pub = self.create_publisher(JointState, 'stepper/command', 10)
+        self.create_subscription(JointState, 'encoder/counts', self._on_counts, 10)
+
+    def _on_counts(self, msg: JointState) -> None:
+        stamp = conv.stamp_to_ns(msg.header.stamp)
+        answer: int | None = stamp
+        if self.late:
+            answer, self._held = self._held, stamp
+        if answer is None:
+            return
+        self.total += 2  # RATE_HZ * 1 ms
+        command = StepperCommand(self.RATE_HZ, self.total, 0.0, False, False)
+        self.pub.publish(conv.stepper_to_msg(command, conv.ns_to_stamp(answer)))
+
+
+@pytest.mark.parametrize('late', [False, True])
+def test_realtime_plant_runs_each_interval_at_the_newest_command(
+        monkeypatch: pytest.MonkeyPatch, late: bool) -> None:
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    nodes: list[Node] = []
+
+    def make(cls: Callable[[], Node]) -> Callable[[], Node]:
+        return lambda: nodes.append(cls()) or nodes[-1]  # type: ignore[func-returns-value]
+
+    code = spin_nodes([make(PlantSim), make(lambda: _StepperStub(late))],
+                      ['--ros-args', '-p', 'mode:=realtime', '-p', 'duration_s:=1.0'],
+                      until=lambda made: made[0].finished)  # type: ignore[attr-defined]
+    assert code == 0
+    plant = nodes[0]
+    assert isinstance(plant, PlantSim)
+    stats = plant.cycle_statistics()
+    assert stats['cycles'] == 1000
+    # A late reply is applied (the cart follows the stub's rate), and counted as late.
+    assert stats['applied_fraction'] > 0.8, stats
+    if late:
+        assert stats['late'] > 0.8 * stats['cycles'] and stats['in_time'] < 0.05 * 1000
+        assert stats['latency_median_ms'] > 0.5  # a whole tick, less the timer's jitter
+    else:
+        assert stats['in_time'] > 0.8 * stats['cycles'] and stats['late'] < 0.1 * 1000
+        assert stats['latency_median_ms'] < 0.5
+    # Each applied command sets the plant's count to the stub's: near 2 per sample.
+    assert plant.plant.total_microsteps > 0.8 * 2 * 1000
+    assert plant.plant.total_microsteps <= 2 * 1000
+    assert 'end-to-end latency median' in plant.summary()

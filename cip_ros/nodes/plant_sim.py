@@ -15,6 +15,10 @@ Two time modes:
   issues on its own, its watchdog's stop ramp, carries a stamp that is no sample's; it
   is applied too, and counted as a missed cycle of the loop. The end-to-end latency of
   every reply (its arrival minus its sample's stamp) is kept and logged at the end.
+  A tick more than a quarter period late (``overruns``) restarts the timer's period,
+  so the next sample comes a full period later rather than a catch-up tick a fraction
+  of a period after it, which no reply could meet; simulated time (one period per
+  sample) then trails the wall clock by the overruns' delay.
 Ground truth (the true state) goes out on its own topic for analysis. The rail's end
 stops (``safety.end_stop_m``) are not simulated as a collision: reaching one is
 counted and reported as an error, since the soft limits must stop the cart before.
@@ -303,8 +307,11 @@ class PlantSim(Node):
                                                                 * self.plant.dt_s))
                 self.missed_samples += 1
             self.plant.advance(self._rate_hz, total)
-            if now_ns - self._stamp_ns > self.dt_ns + self.dt_ns // 2:
+            if now_ns - self._stamp_ns > self.dt_ns + self.dt_ns // 4:
+                # A late tick: the timer would catch up with a tick a fraction of a period
+                # later, too soon for any reply. Restart the period from this one instead.
                 self.overruns += 1
+                self._timer.reset()
         self._stamp_ns = now_ns
         recent = self._recent
         if len(recent) == recent.maxlen:

@@ -263,7 +263,7 @@ def test_lockstep_fall_trips_the_controller_and_the_stalled_plant_ends_the_run(
 
     probe, nodes, reports, code = _run(monkeypatch, ['-p', 'duration_s:=5.0',
                                                      '-p', 'safety.stall_timeout_s:=0.3'], push)
-    assert code == 0  # sim_graph's drain future; the plant's own says False:
+    assert code == 2  # a stalled run fails sim_graph (and experiment) too
     plant, controller = _node(nodes, PlantSim), _node(nodes, ControllerNode)
     assert plant.finished.result() is False and plant.stalled
     assert plant.plant.sample < 5000

@@ -91,7 +91,8 @@ class Recorder(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('recorder', namespace=kwargs.pop('namespace', '/cip'), **kwargs)
         route_core_logging(self)
-        self.params = NodeParameters(self, (), LOCAL, check=self._check)
+        # Read once at start (the bag is open by then): none can change on a running recorder.
+        self.params = NodeParameters(self, (), LOCAL, check=self._check, read_only=True)
         values = self.params.values
         path = values['bag_path'] or time.strftime('bags/cip_%Y%m%d_%H%M%S')
         Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -69,15 +69,18 @@ reach the recorder (s)."""
 
 
 def plant_finished(nodes: Sequence[Node]) -> Future[bool]:
-    """A future that completes DRAIN_S after the plant's run is over."""
+    """A future that completes DRAIN_S after the plant's run is over, with its result.
+
+    False (a stalled lock-step run) makes ``spin_nodes`` return a non-zero exit code.
+    """
     plant = nodes[0]
     assert isinstance(plant, PlantSim)
     drained: Future[bool] = Future()
 
-    def start_drain(_: Future[bool]) -> None:
+    def start_drain(finished: Future[bool]) -> None:
         def done() -> None:
             timer.cancel()
-            drained.set_result(True)
+            drained.set_result(bool(finished.result()))
         timer = plant.create_timer(DRAIN_S, done, clock=STEADY_CLOCK)
 
     plant.finished.add_done_callback(start_drain)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from typing import Any
 
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -318,3 +319,43 @@ def test_sigkill_loses_at_most_half_a_second_and_sigterm_loses_nothing(tmp_path:
         for name, index in _sample_indices(report.destination).items():
             # Every sample up to the last recovered one is there: nothing torn out.
             assert np.array_equal(index, np.arange(index.size)), name
+
+
+@pytest.mark.parametrize('fail_after', [0, 1])
+def test_an_interrupted_write_leaves_a_bag_every_reader_reads(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fail_after: int) -> None:
+    # A SIGINT raises KeyboardInterrupt in whatever runs, here inside rosbags' MCAP
+    # writer after it indexed the message (fail_after 0: before the record is written;
+    # 1: after its first part is written).
+    from rosbags.rosbag2 import storage_mcap
+
+    messages = _messages(300)
+    path = tmp_path / 'bag'
+    real = storage_mcap.write_record
+    calls = {'armed': False}
+
+    def interrupted(bio: Any, op: int, record: Any) -> None:
+        if calls['armed'] and op == 0x05:
+            calls['armed'] = False
+            if fail_after:
+                bio.write(bytes([op]))
+            raise KeyboardInterrupt
+        real(bio, op, record)
+
+    monkeypatch.setattr(storage_mcap, 'write_record', interrupted)
+    bag = BagWriter(path, storage='mcap', flush_period_s=10.0)
+    with bag:
+        for topic, msgtype, _, _ in messages[:3]:
+            bag.add_topic(topic, msgtype, 'reliable')
+        for i, (topic, _, t, data) in enumerate(messages):
+            calls['armed'] = i == 400
+            try:
+                bag.write(topic, t, data)
+            except KeyboardInterrupt:
+                lost = (topic, t, data)
+    kept = [(m[0], m[2], m[3]) for m in messages if (m[0], m[2], m[3]) != lost]
+    assert sorted(_read_rosbags(path)) == sorted(kept)
+    run = load_run(path)  # the fast path, which trusts the chunk index
+    assert sum(series.count for series in run.topics.values()) == len(kept) == 899
+    with (path / 'bag.mcap').open('rb') as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 899

@@ -732,8 +732,9 @@ def test_bag_recorded_through_the_faults_is_readable_and_complete(
     s = faults_session
     assert s.codes['recorder'] == 0, s.logs['recorder']
     bag = s.events['bag']
-    # rosbags' own reader (as any ROS tool reads a bag), through the analysis library.
-    run = load_run(bag, reader='anyreader')
+    # The analysis library's fast path (it trusts the MCAP chunk index, which a SIGINT
+    # inside a write used to leave pointing past the records), then two other readers.
+    run = load_run(bag)
     with (Path(bag) / 'bag.mcap').open('rb') as f:  # and the independent mcap reader
         assert sum(1 for _ in make_reader(f).iter_messages()) == sum(
             series.count for series in run.topics.values())

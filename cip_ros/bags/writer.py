@@ -427,8 +427,8 @@ class BagWriter:
             if not self._is_open:
                 self._check_open()
             try:
-                self._writer.write(conn, log_time_ns,
-                                   memoryview(data) if isinstance(data, bytearray) else data)
+                self._write_whole(conn, log_time_ns,
+                                  memoryview(data) if isinstance(data, bytearray) else data)
             except (WriterError, OSError, sqlite3.Error) as err:
                 msg = f'cannot write to bag {self.path}: {err}'
                 raise BagError(msg) from err
@@ -464,6 +464,37 @@ class BagWriter:
             self.flush_count += 1
 
     # -- helpers -----------------------------------------------------------------------
+
+    def _write_whole(self, conn: Connection, log_time_ns: int, data: bytes | memoryview) -> None:
+        """Write one message, or none of it, whatever interrupts the write.
+
+        rosbags' MCAP writer indexes a message before it writes the record into the
+        pending chunk. An exception in between, such as the KeyboardInterrupt a SIGINT
+        raises in whatever callback is running, would leave an index entry past the
+        chunk's records, and readers that trust the index fail on that chunk. Here
+        the partial message is taken out again before the exception goes on.
+        """
+        storage = self._writer.storage
+        if not isinstance(storage, McapWriter):
+            self._writer.write(conn, log_time_ns, data)  # sqlite3: one INSERT, atomic
+            return
+        chunk = storage.chunk
+        start = chunk.bio.tell()
+        indexed = len(chunk.msgs[conn.id])
+        try:
+            self._writer.write(conn, log_time_ns, data)
+        except BaseException:
+            # A record is op (1 byte) + length (8) + channel, sequence, two times (22)
+            # + data. A whole one stays, as does a chunk rosbags closed meanwhile.
+            size = data.nbytes if isinstance(data, memoryview) else len(data)
+            entries = chunk.msgs[conn.id]
+            if storage.chunk is chunk and chunk.bio.tell() != start + 31 + size:
+                if len(entries) > indexed:  # counted and indexed, but not (all) written
+                    del entries[indexed:]
+                    storage.channel_stats[conn.id] -= 1
+                chunk.bio.truncate(start)
+                chunk.bio.seek(start)
+            raise
 
     def _check_open(self) -> None:
         if self._closed:

@@ -185,7 +185,9 @@ def test_realtime_plant_runs_each_interval_at_the_newest_command(
     else:
         assert stats['in_time'] > 0.8 * stats['cycles'] and stats['late'] < 0.1 * 1000
         assert stats['latency_median_ms'] < 0.5
-    # Each applied command sets the plant's count to the stub's: near 2 per sample.
+    # Each applied command sets the plant's count to the stub's: near 2 per sample (the
+    # stub answered the held samples before the start too).
+    assert plant.held_samples >= 1
     assert plant.plant.total_microsteps > 0.8 * 2 * 1000
-    assert plant.plant.total_microsteps <= 2 * 1000
+    assert plant.plant.total_microsteps <= 2 * (1000 + plant.held_samples)
     assert 'end-to-end latency median' in plant.summary()

@@ -343,7 +343,9 @@ def test_stepper_watchdog_and_rail_limits_on_a_realtime_rig() -> None:
     with ros_context(domain) as context:
         args = ['--ros-args', '-p', 'mode:=realtime', '-p', 'duration_s:=-1.0']
         rclpy_args = dict(context=context, cli_args=args)
-        plant = PlantSim(**rclpy_args)
+        # The commander's commands answer no sample of the plant: start at once.
+        plant = PlantSim(**rclpy_args, parameter_overrides=[
+            Parameter('hold_until_reply', value=False)])
         encoder = EncoderDriver(**rclpy_args)
         stepper = StepperDriverNode(**rclpy_args)
         commander = Commander(context)

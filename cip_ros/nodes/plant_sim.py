@@ -19,6 +19,12 @@ Two time modes:
   so the next sample comes a full period later rather than a catch-up tick a fraction
   of a period after it, which no reply could meet; simulated time (one period per
   sample) then trails the wall clock by the overruns' delay.
+  Real time starts only once the loop is connected end to end: until a stepper command
+  answers one of its samples, the plant holds the pendulum at the initial state, as a
+  hand holds it on the rig, and publishes only its encoder sample, every 0.1 s
+  (``hold_until_reply``; ``held_samples`` on /diagnostics). Across processes discovery
+  takes up to a second or so, and a plant that ran meanwhile would let the pendulum
+  fall before the controller's first command.
 Ground truth (the true state) goes out on its own topic for analysis. The rail's end
 stops (``safety.end_stop_m``) are not simulated as a collision: reaching one is
 counted and reported as an error, since the soft limits must stop the cart before.
@@ -73,9 +79,18 @@ LOCAL = [
          'the first sample (the encoder driver, plus a recorder)', low=1),
     spec('resend_timeout_s', 0.25, 's', 'lockstep: resend a sample whose command has not '
          'come back after this long', low=0.001),
+    spec('hold_until_reply', True, '', 'realtime: hold the pendulum at the initial state, '
+         'publishing its encoder sample every period, until a stepper command answers one '
+         'of those samples (the loop is connected end to end); false starts at once'),
     *safety_specs('safety.end_stop_m', 'safety.stall_timeout_s', 'diagnostics_period_s'),
 ]
 
+
+HOLD_PERIOD_NS = 100_000_000
+"""Real time, held: one encoder sample of the held pendulum this often (ns). Each one a
+connected controller answers adds one sample's acceleration to the stepper driver's
+velocity while the cart stands; at 10 per second that stays below a few cm/s even if
+the stepper -> plant link is the last to connect."""
 
 MISSED_WARN_FRACTION = 0.05
 """Real time: the status turns WARN (and a warning is logged) when at least this share of
@@ -140,6 +155,8 @@ class PlantSim(Node):
         self._sent_at_ns = 0
         self._sample_since_ns = 0
         self._started = False
+        self._reply_seen = False  # real time: a stepper command answered a held sample
+        self.held_samples = 0
         self._truth_msg: JointState | None = None
         self._counts_msg: JointState | None = None
 
@@ -228,6 +245,7 @@ class PlantSim(Node):
         stamp = conv.stamp_to_ns(msg.header.stamp)
         if self.mode == 'realtime':
             if stamp in self._recent_set:  # a reply to a sample (in time or late)
+                self._reply_seen = True
                 self.latencies_ns.append(time.time_ns() - stamp)
                 self.monitor.output(stamp)
             self._last_command = (stamp, rate, total)
@@ -282,6 +300,13 @@ class PlantSim(Node):
         if not self._started:
             if not self._ready():
                 return
+            if self.params.values['hold_until_reply'] and not self._reply_seen:
+                if now_ns - self._stamp_ns >= HOLD_PERIOD_NS:
+                    self.held_samples += 1
+                    self._stamp_ns = now_ns
+                    self._remember(now_ns)
+                    self._publish_counts()
+                return
             self._started = True
         else:
             if self._done():
@@ -313,12 +338,22 @@ class PlantSim(Node):
                 self.overruns += 1
                 self._timer.reset()
         self._stamp_ns = now_ns
+        self._remember(now_ns)
+        self._publish_sample()
+
+    def _remember(self, stamp_ns: int) -> None:
         recent = self._recent
         if len(recent) == recent.maxlen:
             self._recent_set.discard(recent[0])
-        recent.append(now_ns)
-        self._recent_set.add(now_ns)
-        self._publish_sample()
+        recent.append(stamp_ns)
+        self._recent_set.add(stamp_ns)
+
+    def _publish_counts(self) -> None:
+        """Real time, held: the encoder sample of the initial state only."""
+        self._counts_msg = conv.counts_to_msg(self.encoders.read(self.plant.state),
+                                              conv.ns_to_stamp(self._stamp_ns),
+                                              self._counts_msg)
+        self.counts_pub.publish(self._counts_msg)
 
     def cycle_statistics(self) -> dict[str, float]:
         """Cycles so far: applied (in time + late) and missed, with fractions.
@@ -345,7 +380,8 @@ class PlantSim(Node):
             text += (f' ({st["in_time"]} in their own cycle, {st["late"]} late, '
                      f'{st["superseded"]} superseded); end-to-end latency median '
                      f'{st["latency_median_ms"]:.3f} ms, p99 {st["latency_p99_ms"]:.3f} ms '
-                     f'over {len(self.latencies_ns)} replies')
+                     f'over {len(self.latencies_ns)} replies; held {self.held_samples} '
+                     f'samples before the start')
         return text
 
     # Diagnostics ---------------------------------------------------------------------
@@ -355,7 +391,8 @@ class PlantSim(Node):
         self._window_missed, self._window_applied = self.missed_samples, self.applied_samples
         level, message = Health.OK, f'{self.mode}: running'
         if not self._started:
-            message = f'{self.mode}: waiting for the graph'
+            message = (f'{self.mode}: holding the pendulum until the loop answers'
+                       if self.held_samples else f'{self.mode}: waiting for the graph')
         elif self.finished.done():
             message = f'{self.mode}: finished'
         if self.mode == 'realtime' and ticks and missed >= MISSED_WARN_FRACTION * ticks:
@@ -378,6 +415,7 @@ class PlantSim(Node):
             ('superseded_commands', self.superseded_commands),
             ('unsolicited_commands', self.unsolicited_commands),
             ('overruns', self.overruns), ('resent_samples', self.resent_samples),
+            ('held_samples', self.held_samples),
             ('stalled', self.stalled), ('end_stop_hits', self.end_stop_hits),
             ('cart_position_m', state[0]), ('pendulum_angle_rad', state[2]),
             ('rejected_messages', self.rejected_messages),

@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterable, Sequence
 import gc
 import logging
 import math
+import os
 import sys
 import time
 from typing import Any
@@ -57,6 +58,15 @@ DIAGNOSTICS_RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                       durability=DurabilityPolicy.VOLATILE)
 
 STEADY_CLOCK = Clock(clock_type=ClockType.STEADY_TIME)
+
+FASTDDS_TRANSPORTS = 'UDPv4'
+"""Fast DDS transports of a cip_ros process, unless FASTDDS_BUILTIN_TRANSPORTS says
+otherwise. Fast DDS's default adds shared memory, whose port health check can block a
+publisher for up to a second (its 1000 ms default) when the reading process was killed:
+a SIGKILLed controller then froze the estimator's process, and a stepper driver in it
+stopped the cart 0.5-1.0 s late instead of within its 0.17 s bound. Loopback UDP gave
+the same five-process latency here. Within one process Fast DDS delivers intra-process
+either way."""
 
 
 def spec(name: str, default: Any, units: str, description: str, *,
@@ -305,6 +315,7 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
     with the parameter, value and limit, is printed); 2 when ``until`` completed with
     False (the run failed, for example a lock-step loop that stalled).
     """
+    os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', FASTDDS_TRANSPORTS)
     rclpy.init(args=args)
     nodes: list[Node] = []
     code = 0

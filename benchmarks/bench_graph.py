@@ -9,7 +9,8 @@
    (``in_time``), end-to-end latency measured at the plant (encoder sample stamp ->
    stepper command received, every reply), CPU cores used by the process during the run.
 3. real time, five processes (as ``ros2 run`` starts them): the same figures, CPU
-   summed over the five processes.
+   summed over the five processes, plus the controller's trips (from its log) and the
+   processes that did not stop within 20 s of SIGINT.
 Each run uses its own ROS_DOMAIN_ID.
 """
 
@@ -20,6 +21,7 @@ import os
 from pathlib import Path
 import re
 import resource
+import signal
 import statistics
 import subprocess
 import sys
@@ -110,9 +112,17 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
     cpu1, t1 = _proc_cpu_s(pids), time.perf_counter()
     plant.wait(timeout=seconds + 60)
     for p in procs:
-        p.send_signal(2)
+        p.send_signal(signal.SIGINT)
+    hung = 0
     for p in procs:
-        p.wait(timeout=20)
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            hung += 1
+            print(f'  {Path(p.args[0]).name} did not stop within 20 s of SIGINT; SIGTERM',
+                  file=sys.stderr)
+            p.terminate()
+            p.wait(timeout=20)
     text = plant_log.read_text()
     m = re.search(r'(\d+) commands applied, (\d+) missed \((\d+) in their own cycle', text)
     lat = re.search(r'end-to-end latency median ([\d.]+) ms, p99 ([\d.]+) ms', text)
@@ -121,7 +131,8 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
     return {'applied': applied / (applied + missed), 'in_time': in_time / (applied + missed),
             'latency_median_ms': float(lat.group(1)) if lat else float('nan'),
             'latency_p99_ms': float(lat.group(2)) if lat else float('nan'),
-            'cpu_cores': (cpu1 - cpu0) / (t1 - t0)}
+            'cpu_cores': (cpu1 - cpu0) / (t1 - t0), 'hung_on_sigint': hung,
+            'controller_trips': (logdir / 'controller.log').read_text().count('tripped:')}
 
 
 def _print(title: str, rows: list[dict[str, float]]) -> None:

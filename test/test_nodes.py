@@ -21,6 +21,7 @@ from cip_ros.nodes.common import spin_nodes
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+from cip_ros.nodes.state_estimator import StateEstimator
 
 
 def _run_graph(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
@@ -105,6 +106,25 @@ def test_runtime_parameter_changes_are_validated(monkeypatch: pytest.MonkeyPatch
                                                                   0.1])])[0]
         assert result.successful
         assert list(node.get_parameter('gains.k').value) != k_before
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_estimator_keeps_its_estimate_unless_its_design_changes(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import rclpy
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    rclpy.init()
+    try:
+        node = StateEstimator()
+        first = node.estimator
+        assert node.set_parameters([Parameter('safety.max_input_age_s', value=0.05)])[0] \
+            .successful
+        assert node.estimator is first and node._max_age_ns == 50_000_000
+        assert node.set_parameters([Parameter('estimator.cart_accel_noise_m_s2',
+                                              value=0.05)])[0].successful
+        assert node.estimator is not first
         node.destroy_node()
     finally:
         rclpy.try_shutdown()

@@ -80,7 +80,7 @@ LOCAL = [
     spec('resend_timeout_s', 0.25, 's', 'lockstep: resend a sample whose command has not '
          'come back after this long', low=0.001),
     spec('hold_until_reply', True, '', 'realtime: hold the pendulum at the initial state, '
-         'publishing its encoder sample every period, until a stepper command answers one '
+         'publishing its encoder sample every 0.1 s, until a stepper command answers one '
          'of those samples (the loop is connected end to end); false starts at once'),
     *safety_specs('safety.end_stop_m', 'safety.stall_timeout_s', 'diagnostics_period_s'),
 ]
@@ -144,8 +144,8 @@ class PlantSim(Node):
         self._last_command: tuple[int, float, int] | None = None  # stamp, rate, total
         self._received = 0  # commands received; realtime applies the newest
         self._applied_received = 0
-        # Real time: stamps of the last 0.5 s of samples, to tell a late reply (dropped)
-        # from a command the stepper driver issued on its own (applied).
+        # Real time: stamps of the last 0.5 s of samples, to tell a reply to a sample (in
+        # time or late) from a command the stepper driver issued on its own.
         self._recent: deque[int] = deque(maxlen=max(2, int(0.5 * config.sample_rate_hz)))
         self._recent_set: set[int] = set()
         self._window_missed = 0

@@ -80,12 +80,17 @@ class StateEstimator(Node):
         make_estimator(config.model, config.estimator, config.encoder, config.dt_s)
 
     def _build(self, config: Config) -> None:
-        self.estimator = make_estimator(config.model, config.estimator, config.encoder,
-                                        config.dt_s)
+        self._design = (config.model, config.estimator, config.encoder, config.dt_s)
+        self.estimator = make_estimator(*self._design)
         self.waits_for_input = self._waits_for_input()
         self._max_age_ns = int(round(self.params.values['safety.max_input_age_s'] * 1e9))
 
     def _rebuild(self, config: Config, values: dict[str, Any]) -> None:
+        if (config.model, config.estimator, config.encoder, config.dt_s) == self._design:
+            # Only a node setting (input age, input_sync): the estimate runs on.
+            self.waits_for_input = self._waits_for_input()
+            self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
+            return
         self._build(config)
         self.get_logger().info('estimator redesigned; it re-initialises on the next sample')
 

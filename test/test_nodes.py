@@ -4,8 +4,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 import dataclasses
+from pathlib import Path
 
-from graph_tools import fresh_domain_id, Probe
+from graph_tools import (
+    fresh_domain_id,
+    private_domain_id,
+    Probe,
+    ros_context,
+    spin_for,
+    spin_until,
+)
 import numpy as np
 import pytest
 from rclpy.node import Node
@@ -14,7 +22,7 @@ from sensor_msgs.msg import JointState
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
-from cip_ros.core.records import StepperCommand
+from cip_ros.core.records import JointPositions, StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
 from cip_ros.nodes.common import spin_nodes
@@ -211,3 +219,49 @@ def test_realtime_plant_runs_each_interval_at_the_newest_command(
     assert plant.plant.total_microsteps > 0.8 * 2 * 1000
     assert plant.plant.total_microsteps <= 2 * (1000 + plant.held_samples)
     assert 'end-to-end latency median' in plant.summary()
+
+
+@pytest.mark.parametrize('durability', ['transient_local', 'volatile'])
+def test_recorder_durability_decides_which_publishers_it_records(
+        tmp_path: Path, durability: str) -> None:
+    from rclpy.experimental.events_executor import EventsExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+
+    from cip_ros.nodes.common import LOOP_PUBLISHER_QOS
+    from cip_ros.nodes.recorder import Recorder
+
+    with ros_context(private_domain_id()) as context:
+        node = Node('publisher', namespace='/cip', context=context)
+        volatile = QoSProfile(depth=10, durability=DurabilityPolicy.VOLATILE)
+        # Ten samples from a loop publisher before the recorder subscribed (as when the
+        # publisher's side of the match lags), then ten from it and from a volatile
+        # publisher once both matched.
+        loop_pub = node.create_publisher(JointState, 'joint_states', LOOP_PUBLISHER_QOS)
+        other_pub = node.create_publisher(JointState, 'state_estimate', volatile)
+        for k in range(1, 11):
+            loop_pub.publish(conv.positions_to_msg(JointPositions(0.001 * k, 0.0),
+                                                   conv.ns_to_stamp(k)))
+        recorder = Recorder(context=context, parameter_overrides=[
+            Parameter('bag_path', value=str(tmp_path / 'bag')),
+            Parameter('durability', value=durability)])
+        executor = EventsExecutor(context=context)
+        executor.add_node(recorder)
+        executor.add_node(node)
+        sub = recorder._subs[recorder.resolve_topic_name('joint_states')]
+        assert spin_until(executor, lambda: sub.get_publisher_count() == 1, 5.0)
+        spin_until(executor, lambda: other_pub.get_subscription_count() == 1, 2.0)
+        for k in range(11, 21):
+            msg = conv.positions_to_msg(JointPositions(0.001 * k, 0.0), conv.ns_to_stamp(k))
+            loop_pub.publish(msg)
+            other_pub.publish(msg)
+        spin_for(executor, 0.5)
+        counts = recorder.bag.message_counts
+        recorder.destroy_node()
+        node.destroy_node()
+        executor.shutdown()
+    joint_states, estimates = counts['/cip/joint_states'], counts['/cip/state_estimate']
+    if durability == 'transient_local':
+        # The publisher's history brings the early samples; a volatile one does not match.
+        assert (joint_states, estimates) == (20, 0)
+    else:
+        assert (joint_states, estimates) == (10, 10)

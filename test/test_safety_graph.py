@@ -225,7 +225,7 @@ def test_malformed_messages_leave_the_lockstep_run_bit_identical(
                 PlantSim: 4}
     for cls, per_round in expected.items():
         node = _node(nodes, cls)
-        assert node.rejected_messages == per_round * len(rounds), cls
+        assert node.log.rejected == per_round * len(rounds), cls
         reports.append(node.diagnostics.report())
         assert reports[-1].value('rejected_messages') == str(per_round * len(rounds))
 

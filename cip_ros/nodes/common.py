@@ -235,6 +235,13 @@ class ThrottledLog:
         self._period_s = period_s
         self._last: dict[str, float] = {}
         self._held: dict[str, int] = {}
+        self.rejected = 0
+        """Messages passed to :meth:`reject` (a node's ``rejected_messages``)."""
+
+    def reject(self, what: str, err: Exception) -> None:
+        """Count a rejected input message and warn ``rejected <what>: <err>``, throttled."""
+        self.rejected += 1
+        self.warning(what, lambda: f'rejected {what}: {err}')
 
     def _ready(self, key: str) -> int | None:
         now = time.monotonic()

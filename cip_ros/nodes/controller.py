@@ -88,7 +88,6 @@ class ControllerNode(Node):
         self.supervisor = ArmingSupervisor(_limits(config, values))
         self.wall_clock = not uses_sim_time(self)
         self.monitor = LoopMonitor(self.wall_clock)
-        self.rejected_messages = 0
         self.dropped_samples = 0
         self._arm_on_start = bool(values['safety.arm_on_start'])
         self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
@@ -148,10 +147,6 @@ class ControllerNode(Node):
         self._designed_for = (config.controller, config.model)
 
     # Per sample ----------------------------------------------------------------------
-    def _reject(self, err: MessageError) -> None:
-        self.rejected_messages += 1
-        self.log.warning('rejected', lambda: f'rejected state estimate: {err}')
-
     def _on_state(self, msg: JointState) -> None:
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         try:
@@ -160,7 +155,7 @@ class ControllerNode(Node):
             if self.wall_clock:
                 check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
         except MessageError as err:
-            self._reject(err)
+            self.log.reject('state estimate', err)
             return
         supervisor = self.supervisor
         if stamp_ns == self._last_command_stamp_ns:
@@ -265,7 +260,7 @@ class ControllerNode(Node):
         return level, message, [
             ('armed', supervisor.armed), ('state', supervisor.state.value),
             ('reason', supervisor.reason), ('trips', supervisor.trips),
-            ('arms', supervisor.arms), ('rejected_messages', self.rejected_messages),
+            ('arms', supervisor.arms), ('rejected_messages', self.log.rejected),
             ('dropped_samples', self.dropped_samples),
             ('state_age_ms', age * 1e3 if self.wall_clock else 'n/a'),
             ('controller_type', self.params.config.controller.controller_type)]

@@ -53,7 +53,6 @@ class EncoderDriver(Node):
         self.encoders = Encoders(self.params.config.encoder)
         self.wall_clock = not uses_sim_time(self)
         self.monitor = LoopMonitor(self.wall_clock)
-        self.rejected_messages = 0
         self._last_stamp_ns = -1
         self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
         self._msg: JointState | None = None
@@ -81,13 +80,12 @@ class EncoderDriver(Node):
         self.monitor.output(stamp_ns)
 
     def _on_reject(self, err: MessageError) -> None:
-        self.rejected_messages += 1
-        self.log.warning('rejected', lambda: f'rejected encoder sample: {err}')
+        self.log.reject('encoder sample', err)
 
     def _health(self) -> NodeStatus:
         message = 'converting' if self._last_stamp_ns >= 0 else 'waiting for the first sample'
         return Health.OK, message, [('source', self.params.values['source']),
-                                    ('rejected_messages', self.rejected_messages),
+                                    ('rejected_messages', self.log.rejected),
                                     ('dropped_samples', 0)]
 
 

@@ -40,6 +40,7 @@ import statistics
 import time
 from typing import Any
 
+from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
@@ -137,7 +138,6 @@ class PlantSim(Node):
         self.overruns = 0
         self.resent_samples = 0
         self.end_stop_hits = 0
-        self.rejected_messages = 0
         self.stalled = False
         self.latencies_ns: list[int] = []  # real time: arrival - sample stamp, per reply
         self._end_stop_m = float(values['safety.end_stop_m'])
@@ -196,10 +196,8 @@ class PlantSim(Node):
         if self.mode == 'lockstep':
             self.clock_pub.publish(Clock(clock=stamp))
         self._truth_msg = conv.state_to_msg(state, stamp, self._truth_msg)
-        self._counts_msg = conv.counts_to_msg(self.encoders.read(state), stamp,
-                                              self._counts_msg)
         self.truth_pub.publish(self._truth_msg)
-        self.counts_pub.publish(self._counts_msg)
+        self._publish_counts(stamp)
         self._sent_at_ns = STEADY_CLOCK.now().nanoseconds
         if not resend:
             self._sample_since_ns = self._sent_at_ns
@@ -223,15 +221,11 @@ class PlantSim(Node):
             return True
         return False
 
-    def _reject(self, what: str, err: MessageError) -> None:
-        self.rejected_messages += 1
-        self.log.warning(what, lambda: f'rejected {what}: {err}')
-
     def _on_push(self, msg: Float64) -> None:
         try:
             change = conv.msg_to_push(msg)
         except MessageError as err:
-            self._reject('push', err)
+            self.log.reject('push', err)
             return
         self.plant.push(change)
         self.get_logger().info(f'pendulum pushed: theta_dot += {change:g} rad/s')
@@ -240,7 +234,7 @@ class PlantSim(Node):
         try:
             rate, total = conv.msg_to_stepper(msg)
         except MessageError as err:
-            self._reject('stepper command', err)
+            self.log.reject('stepper command', err)
             return
         stamp = conv.stamp_to_ns(msg.header.stamp)
         if self.mode == 'realtime':
@@ -305,7 +299,7 @@ class PlantSim(Node):
                     self.held_samples += 1
                     self._stamp_ns = now_ns
                     self._remember(now_ns)
-                    self._publish_counts()
+                    self._publish_counts(conv.ns_to_stamp(now_ns))
                 return
             self._started = True
         else:
@@ -348,10 +342,9 @@ class PlantSim(Node):
         recent.append(stamp_ns)
         self._recent_set.add(stamp_ns)
 
-    def _publish_counts(self) -> None:
-        """Real time, held: the encoder sample of the initial state only."""
-        self._counts_msg = conv.counts_to_msg(self.encoders.read(self.plant.state),
-                                              conv.ns_to_stamp(self._stamp_ns),
+    def _publish_counts(self, stamp: Time) -> None:
+        """The encoder sample of the current state (alone while the pendulum is held)."""
+        self._counts_msg = conv.counts_to_msg(self.encoders.read(self.plant.state), stamp,
                                               self._counts_msg)
         self.counts_pub.publish(self._counts_msg)
 
@@ -418,7 +411,7 @@ class PlantSim(Node):
             ('held_samples', self.held_samples),
             ('stalled', self.stalled), ('end_stop_hits', self.end_stop_hits),
             ('cart_position_m', state[0]), ('pendulum_angle_rad', state[2]),
-            ('rejected_messages', self.rejected_messages),
+            ('rejected_messages', self.log.rejected),
             ('dropped_samples', self.missed_samples)]
 
 

@@ -61,7 +61,6 @@ class StateEstimator(Node):
         self.wall_clock = not uses_sim_time(self)
         self._build(self.params.config)
         self.monitor = LoopMonitor(self.wall_clock)
-        self.rejected_messages = 0
         self.dropped_samples = 0
         self._last_stamp_ns = -1
         self._last_msg: JointState | None = None
@@ -100,17 +99,13 @@ class StateEstimator(Node):
             return not self.wall_clock
         return sync == 'wait'
 
-    def _reject(self, what: str, err: Exception) -> None:
-        self.rejected_messages += 1
-        self.log.warning(what, lambda: f'rejected {what}: {err}')
-
     def _on_applied(self, msg: AccelStamped) -> None:
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         try:
             value = conv.msg_to_accel(msg)
             check_stamp_order(stamp_ns, self._applied[0])
         except MessageError as err:
-            self._reject('applied acceleration', err)
+            self.log.reject('applied acceleration', err)
             return
         self._applied = (stamp_ns, value)
         pending = self._pending
@@ -126,7 +121,7 @@ class StateEstimator(Node):
             if self.wall_clock:
                 check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
         except MessageError as err:
-            self._reject('joint positions', err)
+            self.log.reject('joint positions', err)
             return
         if stamp_ns == self._last_stamp_ns and self._last_msg is not None:
             self.pub.publish(self._last_msg)  # a resent sample: repeat, do not re-filter
@@ -157,7 +152,7 @@ class StateEstimator(Node):
         return level, message, [
             ('estimator_type', self.params.config.estimator.estimator_type),
             ('waits_for_input', self.waits_for_input),
-            ('rejected_messages', self.rejected_messages),
+            ('rejected_messages', self.log.rejected),
             ('dropped_samples', self.dropped_samples)]
 
 

@@ -114,7 +114,6 @@ class StepperDriverNode(Node):
         self.dt_ns = int(round(1e9 / config.sample_rate_hz))
         self.wall_clock = not uses_sim_time(self)
         self.monitor = LoopMonitor(self.wall_clock)
-        self.rejected_messages = 0
         self.dropped_samples = 0
         self.limited_samples = 0
         self.rail_brake_samples = 0
@@ -181,15 +180,11 @@ class StepperDriverNode(Node):
         self.disturbance_pub.publish(msgs[1])
         self.pulses_pub.publish(msgs[2])
 
-    def _reject(self, what: str, err: MessageError) -> None:
-        self.rejected_messages += 1
-        self.log.warning(what, lambda: f'rejected {what}: {err}')
-
     def _on_position(self, msg: JointState) -> None:
         try:
             positions = conv.msg_to_positions(msg)
         except MessageError as err:
-            self._reject('joint positions', err)
+            self.log.reject('joint positions', err)
             return
         self._offset_m = (positions.cart_position_m
                           - self.driver.total_microsteps * self._m_per_microstep)
@@ -206,7 +201,7 @@ class StepperDriverNode(Node):
             if self.wall_clock:
                 check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
         except MessageError as err:
-            self._reject('command', err)
+            self.log.reject('command', err)
             return
         if stamp_ns == self._last_stamp_ns and self._last_msgs is not None:
             self._publish(self._last_msgs)  # a resent sample: repeat, do not re-integrate
@@ -338,7 +333,7 @@ class StepperDriverNode(Node):
             ('position_referenced', self.position_referenced),
             ('rail_brake_samples', self.rail_brake_samples),
             ('limited_samples', self.limited_samples),
-            ('rejected_messages', self.rejected_messages),
+            ('rejected_messages', self.log.rejected),
             ('dropped_samples', self.dropped_samples)]
 
 

@@ -59,14 +59,18 @@ DIAGNOSTICS_RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
 
 STEADY_CLOCK = Clock(clock_type=ClockType.STEADY_TIME)
 
+SPIN_WAIT_S = 0.1
+"""Longest single wait of a node process's executor before it checks for shutdown (s)."""
+
 FASTDDS_TRANSPORTS = 'UDPv4'
 """Fast DDS transports of a cip_ros process, unless FASTDDS_BUILTIN_TRANSPORTS says
-otherwise. Fast DDS's default adds shared memory, whose port health check can block a
-publisher for up to a second (its 1000 ms default) when the reading process was killed:
-a SIGKILLed controller then froze the estimator's process, and a stepper driver in it
-stopped the cart 0.5-1.0 s late instead of within its 0.17 s bound. Loopback UDP gave
-the same five-process latency here. Within one process Fast DDS delivers intra-process
-either way."""
+otherwise. With Fast DDS's default, which adds shared memory, a SIGKILLed controller
+froze the process of the estimator and stepper driver in 2 of 11 fault-test runs (the
+cart stopped 0.5 and 1.0 s late, against its 0.17 s bound); over UDP alone, 0 of 23.
+Shared memory's port health check, which can block a publisher for its 1000 ms
+timeout, is the suspected cause. Such stalls were still seen over UDP in full test
+runs (see SPIN_WAIT_S). Loopback UDP gave the same five-process latency here; within
+one process Fast DDS delivers intra-process either way."""
 
 
 def spec(name: str, default: Any, units: str, description: str, *,
@@ -340,9 +344,12 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         future = until(nodes) if until is not None else None
         future = future if future is not None else Future[bool]()
         # With a timeout: the EventsExecutor's spin() and untimed spin_until_future_complete
-        # poll, keeping a quarter of a core busy on an idle node; timed waits sleep.
+        # poll, keeping a quarter of a core busy on an idle node; timed waits sleep. The
+        # timeout is short because a process of the real-time rig was seen to stall for
+        # 0.49, 1.0 and 2.0 s (multiples of the 0.5 s it was) after a peer process was
+        # killed; whether the wait itself stalls is not established.
         while rclpy.ok() and not future.done():
-            executor.spin_until_future_complete(future, timeout_sec=0.5)
+            executor.spin_until_future_complete(future, timeout_sec=SPIN_WAIT_S)
         if future.done() and future.result() is False:
             code = 2
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -486,19 +486,24 @@ def running_graph(tmp: Path, separate: tuple[str, ...], *,
     subscribers and the arm service answers. Discovery is pairwise, so the estimator may
     still meet the controller's subscription a little later than the probe does; if
     the controller then arms too late (no command while the pendulum is within the
-    arming angle), the start is repeated once with fresh processes.
+    arming angle), or the plant never starts, the start is repeated once with fresh
+    processes.
     """
     for attempt in (1, 2):
-        last = attempt == 2
-        with _start_graph(tmp / f'attempt{attempt}', separate, record) as (probe, executor,
-                                                                          procs, logs):
-            started = spin_until(executor, lambda: len(probe.commands) > 0, 1.0)
-            if not started and not last:
-                print('\nthe controller armed too late, once more', file=sys.stderr)
-                continue
-            _require(started, 'the controller never armed')
-            yield probe, executor, procs, logs
-            return
+        yielded = False
+        try:
+            with _start_graph(tmp / f'attempt{attempt}', separate, record) as graph:
+                probe = graph[0]
+                _require(spin_until(graph[1], lambda p=probe: len(p.commands) > 0, 1.0),
+                         'the controller never armed')
+                yielded = True
+                yield graph
+                return
+        except PreconditionError as err:
+            if yielded or attempt == 2:
+                raise
+            print(f'\nthe graph did not start ({str(err).splitlines()[0]}), once more',
+                  file=sys.stderr)
 
 
 @contextlib.contextmanager
@@ -529,8 +534,11 @@ def _start_graph(tmp: Path, separate: tuple[str, ...], record: Path | None) -> I
             try:
                 assert spin_until(executor, probe.loop_connected, 30.0), 'graph never connected'
                 probe.open_gate()
-                assert spin_until(executor, lambda: len(probe.truth) > 0, 20.0), \
-                    'the plant never started'
+                # A start on a loaded machine can be slow enough for the controller's
+                # stale-state watchdog to trip while the plant holds the pendulum (its
+                # held samples come at 10 Hz): a start-up failure, tried once more.
+                _require(spin_until(executor, lambda: len(probe.truth) > 0, 20.0),
+                         'the plant never started')
                 probe.close_gate()
                 yield probe, executor, procs, logs
             finally:
@@ -709,10 +717,21 @@ def test_runtime_alpha_and_k_sw_rejections_keep_it_balanced(faults_session: Sess
     assert s.events['balanced_after_parameters'], s.events['trace']
 
 
+def _pauses(s: Session) -> str:
+    """How long the rig paused after the kill, for the stop-time assertions' messages."""
+    truth = s.probe.truth_array()
+    after = truth[truth[:, 0] >= s.events['kill_ns'], 0]
+    gap = np.max(np.diff(after)) * 1e-6 if len(after) > 1 else math.nan
+    plant = s.probe.report('/cip/plant_sim')
+    longest = plant.value('longest_tick_interval_ms') if plant is not None else '?'
+    return (f'longest gap between ground-truth samples after the kill {gap:.1f} ms; '
+            f'longest plant tick interval of the run {longest} ms')
+
+
 def test_killed_controller_stops_the_cart_within_the_bound(faults_session: Session) -> None:
     s = faults_session
     stop = stop_time_s(s.probe.truth_array(), s.events['kill_ns'])
-    assert stop <= STOP_BOUND_S, stop
+    assert stop <= STOP_BOUND_S, (stop, _pauses(s))
     stepper = s.events['reports_after_kill']['/cip/stepper_driver']
     assert stepper.value('watchdog') == 'stopped' and stepper.level is Health.WARN
     # The plant reports that the loop misses its samples.
@@ -720,8 +739,10 @@ def test_killed_controller_stops_the_cart_within_the_bound(faults_session: Sessi
     assert int(plant.value('missed_last_period')) > 0.8 * RATE_HZ
     assert plant.level is Health.WARN
     assert 'the loop missed' in s.logs['rig']
+    # The longest tick interval is at least the mean one, the period.
+    assert float(plant.value('longest_tick_interval_ms')) >= 0.99 * 1e3 / RATE_HZ
     print(f'controller killed: cart stopped {stop * 1e3:.1f} ms later '
-          f'(bound {STOP_BOUND_S * 1e3:.0f} ms)')
+          f'(bound {STOP_BOUND_S * 1e3:.0f} ms); {_pauses(s)}')
 
 
 def test_bag_recorded_through_the_faults_is_readable_and_complete(
@@ -807,14 +828,14 @@ def test_killed_estimator_stops_the_cart_within_the_bound(
     stop = stop_time_s(s.probe.truth_array(), s.events['kill_ns'])
     speed = abs(s.events['speed_at_kill'])
     # The ramp alone takes |v| / a_max; the bound allows for v_max.
-    assert speed / 20.0 - 0.002 <= stop <= STOP_BOUND_S, stop
+    assert speed / 20.0 - 0.002 <= stop <= STOP_BOUND_S, (stop, _pauses(s))
     controller = s.events['controller']
     assert controller.value('state') == 'tripped' and controller.level is Health.ERROR
     assert 'state estimate stale' in controller.value('reason')
     assert not s.events['arm'].success
     assert 'stale' in s.events['arm'].message
     print(f'estimator killed at {speed:.2f} m/s: cart stopped {stop * 1e3:.1f} ms later '
-          f'(bound {STOP_BOUND_S * 1e3:.0f} ms)')
+          f'(bound {STOP_BOUND_S * 1e3:.0f} ms); {_pauses(s)}')
 
 
 def _quiet(probe: FaultProbe) -> bool:

@@ -136,6 +136,9 @@ class PlantSim(Node):
         self.superseded_commands = 0  # replies overtaken by a newer one before a tick
         self.unsolicited_commands = 0
         self.overruns = 0
+        self.longest_tick_interval_ns = 0  # real time, since the start
+        self._period_tick_interval_ns = 0  # ... in the current diagnostics period
+        self._last_tick_ns = 0
         self.resent_samples = 0
         self.end_stop_hits = 0
         self.stalled = False
@@ -291,6 +294,11 @@ class PlantSim(Node):
     # Real time ---------------------------------------------------------------------
     def _realtime_tick(self) -> None:
         now_ns = self.get_clock().now().nanoseconds
+        if self._started:
+            interval = now_ns - self._last_tick_ns
+            self._period_tick_interval_ns = max(self._period_tick_interval_ns, interval)
+            self.longest_tick_interval_ns = max(self.longest_tick_interval_ns, interval)
+        self._last_tick_ns = now_ns
         if not self._started:
             if not self._ready():
                 return
@@ -382,6 +390,8 @@ class PlantSim(Node):
         missed = self.missed_samples - self._window_missed
         ticks = missed + self.applied_samples - self._window_applied
         self._window_missed, self._window_applied = self.missed_samples, self.applied_samples
+        interval_ms = self._period_tick_interval_ns * 1e-6
+        self._period_tick_interval_ns = 0
         level, message = Health.OK, f'{self.mode}: running'
         if not self._started:
             message = (f'{self.mode}: holding the pendulum until the loop answers'
@@ -407,7 +417,10 @@ class PlantSim(Node):
             ('late_commands', self.late_commands),
             ('superseded_commands', self.superseded_commands),
             ('unsolicited_commands', self.unsolicited_commands),
-            ('overruns', self.overruns), ('resent_samples', self.resent_samples),
+            ('overruns', self.overruns),
+            ('longest_tick_interval_last_period_ms', round(interval_ms, 3)),
+            ('longest_tick_interval_ms', round(self.longest_tick_interval_ns * 1e-6, 3)),
+            ('resent_samples', self.resent_samples),
             ('held_samples', self.held_samples),
             ('stalled', self.stalled), ('end_stop_hits', self.end_stop_hits),
             ('cart_position_m', state[0]), ('pendulum_angle_rad', state[2]),

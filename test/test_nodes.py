@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Sequence
 import dataclasses
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import numpy as np
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 from sensor_msgs.msg import JointState
 
 from cip_ros import conversions as conv
@@ -30,6 +32,7 @@ from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import graph_factories, plant_finished
 from cip_ros.nodes.state_estimator import StateEstimator
+from cip_ros.nodes.stepper_driver import StepperDriverNode
 
 
 def _run_graph(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
@@ -156,6 +159,32 @@ def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     assert np.max(np.abs(truth[:, 2])) <= 0.125
     assert np.max(np.abs(truth[-1000:, 2])) < 0.03
     assert len(plant.latencies_ns) > 0.8 * 4000
+
+
+def test_timers_that_are_reset_have_clocks_of_their_own(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Timers that their nodes reset run on clocks no other timer of the process uses.
+
+    They are the plant's real-time tick and the stepper's stop ramp. rclpy's
+    EventsExecutor would otherwise dispatch the other timers of that clock twice around
+    each reset, the second time early, and then skip a period.
+    """
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    users: Counter[int] = Counter()
+    resettable: list[int] = []
+
+    def inspect(nodes: Sequence[Node]) -> Future[bool]:
+        users.update(id(t.clock) for n in nodes for t in n.timers)
+        plant = next(n for n in nodes if isinstance(n, PlantSim))
+        stepper = next(n for n in nodes if isinstance(n, StepperDriverNode))
+        resettable.extend(id(t.clock) for t in (plant._timer, stepper._ramp_timer))
+        done = Future[bool]()
+        done.set_result(True)
+        return done
+
+    assert spin_nodes(graph_factories(), ['--ros-args', '-p', 'mode:=realtime'],
+                      until=inspect) == 0
+    assert len(resettable) == 2 and sum(users.values()) > 5
+    assert [users[c] for c in resettable] == [1, 1]
 
 
 class _StepperStub(Node):

@@ -38,14 +38,16 @@ from rclpy.task import Future
 from cip_ros.core.config import check_value, Config, from_flat, parameter_specs, ParameterSpec
 from cip_ros.core.errors import CipError, ConfigError
 
-# Loop publishers keep 100 samples (0.1 s) so a reliable recorder that falls behind
-# briefly still gets every message; loop subscribers keep only the newest sample,
-# so a consumer that falls behind acts on the latest one, not a backlog. The
+# Loop publishers keep 1000 samples (1 s) so a reliable recorder that falls behind
+# or loses packets for a while still gets every message retransmitted (the fault tests
+# saw other processes' subscribers get none of a process's samples for 0.5 and 0.8 s
+# after a peer was SIGKILLed, while that process ran on); loop subscribers keep only
+# the newest sample, so a consumer that falls behind acts on the latest one. The
 # publishers are TRANSIENT_LOCAL so that a recorder whose subscription the publisher
 # side discovers a few ms late still receives those samples from the history (volatile
 # loop subscribers ask for no history and never see an old sample).
 LOOP_PUBLISHER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
-                                history=HistoryPolicy.KEEP_LAST, depth=100,
+                                history=HistoryPolicy.KEEP_LAST, depth=1000,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
 LOOP_SUBSCRIBER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                  history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -58,6 +60,21 @@ DIAGNOSTICS_RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                       durability=DurabilityPolicy.VOLATILE)
 
 STEADY_CLOCK = Clock(clock_type=ClockType.STEADY_TIME)
+"""The steady clock of the timers that are never reset (diagnostics, watchdog looks)."""
+
+
+def resettable_timer_clock() -> Clock:
+    """A steady clock of its own, for one timer that its node resets.
+
+    rclpy's EventsExecutor manages the timers of each clock together, and a reset
+    re-evaluates them all: a timer of that clock that is due then is dispatched twice,
+    the second time early, after which it skips its next period (measured: with a 1 ms
+    timer reset on every tick, 11-16 of 100 calls of each 10 Hz timer on the same clock
+    came twice and then a period late; none on a clock of their own). A node's
+    diagnostics report would go missing that way. A timer that is reset therefore
+    gets a clock that no other timer uses.
+    """
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 SPIN_WAIT_S = 0.1
 """Longest single wait of a node process's executor before it checks for shutdown (s)."""

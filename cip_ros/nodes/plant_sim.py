@@ -59,6 +59,7 @@ from cip_ros.nodes.common import (
     LOOP_SUBSCRIBER_QOS,
     NodeParameters,
     percentile,
+    resettable_timer_clock,
     route_core_logging,
     spec,
     spin_nodes,
@@ -177,7 +178,7 @@ class PlantSim(Node):
             self._timer = self.create_timer(0.01, self._lockstep_watch, clock=STEADY_CLOCK)
         else:
             self._timer = self.create_timer(config.dt_s, self._realtime_tick,
-                                            clock=STEADY_CLOCK)
+                                            clock=resettable_timer_clock())
         self.get_logger().info(
             f'{self.mode} plant, scenario {scenario.name}, '
             f'{"unbounded" if self.samples < 0 else self.samples} samples at '

@@ -54,6 +54,7 @@ from cip_ros.nodes.common import (
     LOOP_PUBLISHER_QOS,
     LOOP_SUBSCRIBER_QOS,
     NodeParameters,
+    resettable_timer_clock,
     route_core_logging,
     spec,
     spin_nodes,
@@ -152,7 +153,7 @@ class StepperDriverNode(Node):
             self._last_watch_ns = time.monotonic_ns()
             self.create_timer(watch_s, self._watch, clock=STEADY_CLOCK)
             self._ramp_timer = self.create_timer(config.dt_s, self._ramp_tick,
-                                                 clock=STEADY_CLOCK)
+                                                 clock=resettable_timer_clock())
             self._ramp_timer.cancel()
 
     @staticmethod

@@ -784,6 +784,11 @@ def test_bag_recorded_through_the_faults_is_readable_and_complete(
         assert inside == 0, (inside, before[i + 1] - before[i])
     assert len(before) >= 0.5 * (kill - first) * 1e-9 * RATE_HZ
     assert np.count_nonzero(truth.stamp_ns > kill) > 0.5 * RATE_HZ  # and on after it
+    gaps = {t: np.max(np.diff(np.sort(st[st > kill]))) * 1e-6 for t in (
+        'ground_truth/state', 'encoder/counts', 'state_estimate')
+        if (st := run.series(t).stamp_ns) is not None}
+    print('bag after the kill, longest gap: ' + ', '.join(f'{t} {g:.1f} ms'
+                                                         for t, g in gaps.items()))
     for topic in ('encoder/counts', 'joint_states', 'state_estimate', 'stepper/command',
                   'stepper/applied_acceleration'):
         stamps = run.series(topic).stamp_ns

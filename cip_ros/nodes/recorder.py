@@ -11,7 +11,7 @@ have matched their publishers: a plant waiting for two subscribers of its counts
 topic is connected, and the first sample is in the bag. Matching is seen from the
 recorder's side only; a publisher in another process may discover the recorder's
 subscription some ms later. The loop publishers are therefore TRANSIENT_LOCAL with
-100 samples of history, and the recorder asks for that history: whatever it missed
+1000 samples of history, and the recorder asks for that history: whatever it missed
 while the match completed arrives then. A volatile publisher on a loop topic (e.g.
 ``ros2 topic pub`` without ``--qos-durability transient_local``) does not match such a
 subscription (rclpy logs the incompatible QoS); ``durability:=volatile`` records it,

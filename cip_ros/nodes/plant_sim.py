@@ -199,9 +199,9 @@ class PlantSim(Node):
         state = self.plant.state
         if self.mode == 'lockstep':
             self.clock_pub.publish(Clock(clock=stamp))
+        self._publish_counts(stamp)  # the loop's input first, then the analysis topic
         self._truth_msg = conv.state_to_msg(state, stamp, self._truth_msg)
         self.truth_pub.publish(self._truth_msg)
-        self._publish_counts(stamp)
         self._sent_at_ns = STEADY_CLOCK.now().nanoseconds
         if not resend:
             self._sample_since_ns = self._sent_at_ns

@@ -4,9 +4,9 @@ In-process tiers first (the composed graph on one executor: bad messages leave a
 lock-step run bit-identical to the offline runner, a fall trips the controller and
 the stalled plant ends the run, the stepper's watchdog and rail limits on a real-time
 rig, runtime parameter validation of every node), then fault tests on real processes
-in real time: the estimator or the controller killed mid-run, a push past the fall
-threshold, disarm and re-arm, NaN and malformed messages, runtime parameter
-rejections, bad parameter files, and the bag recorded through the faults.
+in real time: the estimator, the controller or the stepper driver killed mid-run, a
+push past the fall threshold, disarm and re-arm, NaN and malformed messages, runtime
+parameter rejections, bad parameter files, and the bag recorded through the faults.
 
 Stop-time bound: from the last command to a standing cart takes at most
 ``stop_time_bound_s`` = safety.command_timeout_s + v_max / a_max + 0.1 s of margin (the
@@ -841,6 +841,43 @@ def test_killed_estimator_stops_the_cart_within_the_bound(
     assert 'stale' in s.events['arm'].message
     print(f'estimator killed at {speed:.2f} m/s: cart stopped {stop * 1e3:.1f} ms later '
           f'(bound {STOP_BOUND_S * 1e3:.0f} ms); {_pauses(s)}')
+
+
+PULSE_STOP_BOUND_S = stop_time_bound_s(
+    float(SAFETY_SPECS['safety.pulse_timeout_s'].default), StepperConfig().max_velocity_m_s,
+    StepperConfig().max_acceleration_m_s2)
+"""Stepper driver killed: the plant's pulse generator times out and ramps down (s)."""
+
+
+@pytest.fixture(scope='module')
+def stepper_kill_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
+    """Kill the stepper driver while the cart moves fast in the initial transient."""
+    return _with_retry(_stepper_kill, tmp_path_factory.mktemp('stepper_kill'))
+
+
+def _stepper_kill(tmp: Path) -> Session:
+    events: dict[str, Any] = {}
+    with running_graph(tmp, ('stepper_driver',)) as (probe, executor, procs, logs):
+        fast = spin_until(executor, lambda: abs(probe.truth[-1][2]) > 0.2, 5.0)
+        _require(fast, 'the cart never moved at 0.2 m/s')
+        events['speed_at_kill'] = probe.truth[-1][2]
+        events['kill_ns'] = time.time_ns()
+        procs['stepper_driver'].send_signal(signal.SIGKILL)
+        spin_for(executor, 0.5)
+    return Session(probe, logs, events, {n: p.returncode for n, p in procs.items()})
+
+
+def test_killed_stepper_driver_stops_the_cart_within_the_bound(
+        stepper_kill_session: Session) -> None:
+    s = stepper_kill_session
+    stop = stop_time_s(s.probe.truth_array(), s.events['kill_ns'])
+    speed = abs(s.events['speed_at_kill'])
+    assert speed / 20.0 <= stop <= PULSE_STOP_BOUND_S, (stop, _pauses(s))
+    assert 'safety.pulse_timeout_s: the pulse generator ramps the cart to a stop' in \
+        s.logs['rig']
+    assert 'pulse generator: cart stopped' in s.logs['rig']
+    print(f'stepper driver killed at {speed:.2f} m/s: cart stopped {stop * 1e3:.1f} ms '
+          f'later (bound {PULSE_STOP_BOUND_S * 1e3:.0f} ms); {_pauses(s)}')
 
 
 def _quiet(probe: FaultProbe) -> bool:

@@ -11,9 +11,12 @@ Two time modes:
   generator, runs each interval at the newest step rate received: the reply to the
   sample just ending (in its own cycle), else a late reply to an older sample (applied
   and counted as late), else nothing new (the previous rate is held and the cycle
-  counted as missed; reported each diagnostics period). A command the stepper driver
-  issues on its own, its watchdog's stop ramp, carries a stamp that is no sample's; it
-  is applied too, and counted as a missed cycle of the loop. The end-to-end latency of
+  counted as missed; reported each diagnostics period). Like a pulse generator with a
+  command timeout, once no stepper command has come for ``safety.pulse_timeout_s`` it
+  ramps the rate down at the stepper's acceleration limit (0 keeps the last rate). A
+  command the stepper driver issues on its own, its watchdog's stop ramp, carries a
+  stamp that is no sample's; it is applied too, and counted as a missed cycle of the
+  loop. The end-to-end latency of
   every reply (its arrival minus its sample's stamp) is kept and logged at the end.
   A tick more than a quarter period late (``overruns``) restarts the timer's period,
   so the next sample comes a full period later rather than a catch-up tick a fraction
@@ -84,7 +87,8 @@ LOCAL = [
     spec('hold_until_reply', True, '', 'realtime: hold the pendulum at the initial state, '
          'publishing its encoder sample every 0.1 s, until a stepper command answers one '
          'of those samples (the loop is connected end to end); false starts at once'),
-    *safety_specs('safety.end_stop_m', 'safety.stall_timeout_s', 'diagnostics_period_s'),
+    *safety_specs('safety.end_stop_m', 'safety.stall_timeout_s', 'safety.pulse_timeout_s',
+                  'diagnostics_period_s'),
 ]
 
 
@@ -137,6 +141,11 @@ class PlantSim(Node):
         self.superseded_commands = 0  # replies overtaken by a newer one before a tick
         self.unsolicited_commands = 0
         self.overruns = 0
+        self.pulse_timeout_samples = 0  # real time: samples ramped down with no command
+        self._pulse_timeout_ns = int(values['safety.pulse_timeout_s'] * 1e9)
+        self._ramp_m_s = config.stepper.max_acceleration_m_s2 * config.dt_s  # per sample
+        self._last_command_ns = 0  # real time: wall clock of the newest stepper command
+        self._pulse_ramping = False
         self.longest_tick_interval_ns = 0  # real time, since the start
         self._period_tick_interval_ns = 0  # ... in the current diagnostics period
         self._last_tick_ns = 0
@@ -248,6 +257,8 @@ class PlantSim(Node):
                 self.monitor.output(stamp)
             self._last_command = (stamp, rate, total)
             self._received += 1
+            self._last_command_ns = time.time_ns()
+            self._pulse_ramping = False
             return
         if not self._started or stamp != self._stamp_ns or self.finished.done():
             return  # a stale or repeated reply
@@ -330,7 +341,9 @@ class PlantSim(Node):
                     self.unsolicited_commands += 1
                     self.missed_samples += 1
             else:
-                # Nothing new: the pulse generator keeps its previous rate.
+                # Nothing new: the pulse generator keeps its previous rate, or after its
+                # timeout ramps it down.
+                self._pulse_timeout(now_ns)
                 total = self.plant.total_microsteps + int(round(self._rate_hz
                                                                 * self.plant.dt_s))
                 self.missed_samples += 1
@@ -343,6 +356,25 @@ class PlantSim(Node):
         self._stamp_ns = now_ns
         self._remember(now_ns)
         self._publish_sample()
+
+    def _pulse_timeout(self, now_ns: int) -> None:
+        """After ``safety.pulse_timeout_s`` without a command, slow the rate by one sample."""
+        timeout = self._pulse_timeout_ns
+        if timeout <= 0 or self._rate_hz == 0.0 or now_ns - self._last_command_ns <= timeout:
+            return
+        m_per_step = self.plant.m_per_microstep
+        if not self._pulse_ramping:
+            self._pulse_ramping = True
+            self.get_logger().warning(
+                f'no stepper command for {(now_ns - self._last_command_ns) * 1e-9:.3f} s > '
+                f'safety.pulse_timeout_s: the pulse generator ramps the cart to a stop from '
+                f'{self._rate_hz * m_per_step:.3f} m/s')
+        speed = max(0.0, abs(self._rate_hz) * m_per_step - self._ramp_m_s)
+        self.pulse_timeout_samples += 1
+        self._rate_hz = math.copysign(speed / m_per_step, self._rate_hz)
+        if speed == 0.0:
+            self.get_logger().warning('pulse generator: cart stopped, no stepper command')
+            self.diagnostics.publish()
 
     def _remember(self, stamp_ns: int) -> None:
         recent = self._recent
@@ -423,6 +455,7 @@ class PlantSim(Node):
             ('longest_tick_interval_ms', round(self.longest_tick_interval_ns * 1e-6, 3)),
             ('resent_samples', self.resent_samples),
             ('held_samples', self.held_samples),
+            ('pulse_timeout_samples', self.pulse_timeout_samples),
             ('stalled', self.stalled), ('end_stop_hits', self.end_stop_hits),
             ('cart_position_m', state[0]), ('pendulum_angle_rad', state[2]),
             ('rejected_messages', self.log.rejected),

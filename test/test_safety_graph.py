@@ -804,6 +804,16 @@ def test_bag_recorded_through_the_faults_is_readable_and_complete(
                for kv in st.values)
 
 
+def _kill_when_fast(probe: FaultProbe, executor: EventsExecutor,
+                    process: subprocess.Popen[bytes], events: dict[str, Any]) -> None:
+    """SIGKILL ``process`` once the cart moves at 0.2 m/s (the initial transient)."""
+    fast = spin_until(executor, lambda: abs(probe.truth[-1][2]) > 0.2, 5.0)
+    _require(fast, 'the cart never moved at 0.2 m/s')
+    events['speed_at_kill'] = probe.truth[-1][2]
+    events['kill_ns'] = time.time_ns()
+    process.send_signal(signal.SIGKILL)
+
+
 @pytest.fixture(scope='module')
 def estimator_kill_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     """Kill the estimator while the cart moves fast in the initial transient."""
@@ -814,11 +824,7 @@ def _estimator_kill(tmp: Path) -> Session:
     events: dict[str, Any] = {}
     separate = ('state_estimator', 'controller')
     with running_graph(tmp, separate) as (probe, executor, procs, logs):
-        fast = spin_until(executor, lambda: abs(probe.truth[-1][2]) > 0.2, 5.0)
-        _require(fast, 'the cart never moved at 0.2 m/s')
-        events['speed_at_kill'] = probe.truth[-1][2]
-        events['kill_ns'] = time.time_ns()
-        procs['state_estimator'].send_signal(signal.SIGKILL)
+        _kill_when_fast(probe, executor, procs['state_estimator'], events)
         spin_until(executor, lambda: (r := probe.report('/cip/controller')) is not None
                    and r.value('state') == 'tripped', 3.0)
         events['arm'] = call(executor, probe.arm_client.call_async(Trigger.Request()))
@@ -858,11 +864,7 @@ def stepper_kill_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
 def _stepper_kill(tmp: Path) -> Session:
     events: dict[str, Any] = {}
     with running_graph(tmp, ('stepper_driver',)) as (probe, executor, procs, logs):
-        fast = spin_until(executor, lambda: abs(probe.truth[-1][2]) > 0.2, 5.0)
-        _require(fast, 'the cart never moved at 0.2 m/s')
-        events['speed_at_kill'] = probe.truth[-1][2]
-        events['kill_ns'] = time.time_ns()
-        procs['stepper_driver'].send_signal(signal.SIGKILL)
+        _kill_when_fast(probe, executor, procs['stepper_driver'], events)
         spin_for(executor, 0.5)
     return Session(probe, logs, events, {n: p.returncode for n, p in procs.items()})
 

@@ -886,7 +886,10 @@ def _stepper_kill(tmp: Path) -> Session:
     events: dict[str, Any] = {}
     with running_graph(tmp, ('stepper_driver',)) as (probe, executor, procs, logs):
         _kill_when_fast(probe, executor, procs['stepper_driver'], events)
-        spin_for(executor, 0.5)
+        # Until the cart stands (the rig process was once seen to pause for seconds
+        # right after a kill), then a little more.
+        spin_until(executor, lambda: probe.truth[-1][2] == 0.0, 6.0)
+        spin_for(executor, 0.2)
         _wait_plant_report(probe, executor, events['kill_ns'])
     return Session(probe, logs, events, {n: p.returncode for n, p in procs.items()})
 

@@ -672,6 +672,7 @@ def _faults(tmp: Path) -> Session:
         # Kill the controller.
         events['kill_ns'] = time.time_ns()
         procs['controller'].send_signal(signal.SIGKILL)
+        _settle_after_kill(probe, executor)
         # Reports that cover a whole period after the kill.
         since = events['kill_ns'] + int(1.1e9)
         assert spin_until(executor, lambda: probe.report('/cip/plant_sim', since) is not None
@@ -721,15 +722,20 @@ def test_runtime_alpha_and_k_sw_rejections_keep_it_balanced(faults_session: Sess
 
 
 def _plant_pause_s(s: Session) -> float:
-    """The plant's longest pause in the run beyond one period (s), from a report after the kill.
+    """How long the plant paused after the kill (s), from its ``paused_ms`` reports.
 
-    The plant shares its process with the stepper driver; while that process does not
-    run, the simulated cart stands still with it (one sample per tick), and the stop
-    takes that much longer on the wall clock only.
+    The newest report less the last one before the kill. The plant shares its process
+    with the stepper driver; while that process does not run, the simulated cart
+    stands still with it (one sample per tick), and the stop takes that much longer on
+    the wall clock only.
     """
-    plant = s.probe.report('/cip/plant_sim', s.events['kill_ns'])
-    assert plant is not None, 'no plant report after the kill'
-    return max(0.0, float(plant.value('longest_tick_interval_ms')) * 1e-3 - 1.0 / RATE_HZ)
+    kill = s.events['kill_ns']
+    after = s.probe.report('/cip/plant_sim', kill)
+    assert after is not None, 'no plant report after the kill'
+    before = [r for received, r in s.probe.reports
+              if received < kill and r.name == '/cip/plant_sim']
+    start = float(before[-1].value('paused_ms')) if before else 0.0
+    return max(0.0, float(after.value('paused_ms')) - start) * 1e-3
 
 
 def _pauses(s: Session) -> str:
@@ -738,12 +744,19 @@ def _pauses(s: Session) -> str:
     after = truth[truth[:, 0] >= s.events['kill_ns'], 0]
     gap = np.max(np.diff(after)) * 1e-6 if len(after) > 1 else math.nan
     return (f'longest gap between ground-truth samples after the kill {gap:.1f} ms; '
-            f'the plant paused at most {_plant_pause_s(s) * 1e3:.1f} ms in the run')
+            f'the plant paused {_plant_pause_s(s) * 1e3:.1f} ms after the kill')
 
 
-def _wait_plant_report(probe: FaultProbe, executor: EventsExecutor, since_ns: int) -> None:
-    assert spin_until(executor, lambda: probe.report('/cip/plant_sim', since_ns) is not None,
-                      3.0), 'no plant report after the kill'
+def _settle_after_kill(probe: FaultProbe, executor: EventsExecutor) -> None:
+    """Wait for a standing cart, then for a plant report made after that.
+
+    Long enough for the pauses of the rig process seen right after a kill (1 s, then
+    2 s), so the stop and the plant's ``paused_ms`` are both in.
+    """
+    spin_until(executor, lambda: probe.truth[-1][2] == 0.0, 8.0)
+    still = time.time_ns()
+    assert spin_until(executor, lambda: probe.report('/cip/plant_sim', still) is not None,
+                      3.0), 'no plant report after the cart stood'
 
 
 def test_killed_controller_stops_the_cart_within_the_bound(faults_session: Session) -> None:
@@ -849,7 +862,7 @@ def _estimator_kill(tmp: Path) -> Session:
                    and r.value('state') == 'tripped', 3.0)
         events['arm'] = call(executor, probe.arm_client.call_async(Trigger.Request()))
         events['controller'] = probe.report('/cip/controller')
-        _wait_plant_report(probe, executor, events['kill_ns'])
+        _settle_after_kill(probe, executor)
     return Session(probe, logs, events, {n: p.returncode for n, p in procs.items()})
 
 
@@ -886,11 +899,7 @@ def _stepper_kill(tmp: Path) -> Session:
     events: dict[str, Any] = {}
     with running_graph(tmp, ('stepper_driver',)) as (probe, executor, procs, logs):
         _kill_when_fast(probe, executor, procs['stepper_driver'], events)
-        # Until the cart stands (the rig process was once seen to pause for seconds
-        # right after a kill), then a little more.
-        spin_until(executor, lambda: probe.truth[-1][2] == 0.0, 6.0)
-        spin_for(executor, 0.2)
-        _wait_plant_report(probe, executor, events['kill_ns'])
+        _settle_after_kill(probe, executor)
     return Session(probe, logs, events, {n: p.returncode for n, p in procs.items()})
 
 

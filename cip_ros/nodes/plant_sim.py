@@ -147,6 +147,7 @@ class PlantSim(Node):
         self._last_command_ns = 0  # real time: wall clock of the newest stepper command
         self._pulse_ramping = False
         self.longest_tick_interval_ns = 0  # real time, since the start
+        self.paused_ns = 0  # real time: sum of tick intervals beyond two periods, less one
         self._period_tick_interval_ns = 0  # ... in the current diagnostics period
         self._last_tick_ns = 0
         self.resent_samples = 0
@@ -310,6 +311,8 @@ class PlantSim(Node):
             interval = now_ns - self._last_tick_ns
             self._period_tick_interval_ns = max(self._period_tick_interval_ns, interval)
             self.longest_tick_interval_ns = max(self.longest_tick_interval_ns, interval)
+            if interval > 2 * self.dt_ns:
+                self.paused_ns += interval - self.dt_ns
         self._last_tick_ns = now_ns
         if not self._started:
             if not self._ready():
@@ -453,6 +456,7 @@ class PlantSim(Node):
             ('overruns', self.overruns),
             ('longest_tick_interval_last_period_ms', round(interval_ms, 3)),
             ('longest_tick_interval_ms', round(self.longest_tick_interval_ns * 1e-6, 3)),
+            ('paused_ms', round(self.paused_ns * 1e-6, 3)),
             ('resent_samples', self.resent_samples),
             ('held_samples', self.held_samples),
             ('pulse_timeout_samples', self.pulse_timeout_samples),

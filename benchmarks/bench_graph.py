@@ -81,7 +81,8 @@ def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
             'cpu_cores': (marks['cpu1'] - marks['cpu0']) / wall}
 
 
-def _proc_cpu_s(pids: list[int]) -> float:
+def proc_cpu_s(pids: list[int]) -> float:
+    """CPU seconds (user + system) the processes ``pids`` have used so far."""
     total = 0.0
     tick = os.sysconf('SC_CLK_TCK')
     for pid in pids:
@@ -107,9 +108,9 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
     while 'realtime plant' not in plant_log.read_text() and plant.poll() is None:
         time.sleep(0.05)
     time.sleep(min(3.0, seconds / 3))
-    cpu0, t0 = _proc_cpu_s(pids), time.perf_counter()
+    cpu0, t0 = proc_cpu_s(pids), time.perf_counter()
     time.sleep(seconds / 3)
-    cpu1, t1 = _proc_cpu_s(pids), time.perf_counter()
+    cpu1, t1 = proc_cpu_s(pids), time.perf_counter()
     plant.wait(timeout=seconds + 60)
     for p in procs:
         p.send_signal(signal.SIGINT)

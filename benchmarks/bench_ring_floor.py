@@ -19,19 +19,24 @@ from __future__ import annotations
 
 import argparse
 import os
-from pathlib import Path
 import signal
 import statistics
 import subprocess
 import sys
 import time
 
+from bench_graph import proc_cpu_s
 import rclpy
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from cip_ros.nodes.common import FASTDDS_TRANSPORTS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
+from cip_ros.nodes.common import (
+    FASTDDS_TRANSPORTS,
+    LOOP_PUBLISHER_QOS,
+    LOOP_SUBSCRIBER_QOS,
+    percentile,
+)
 
 HOPS = 5
 RATE_HZ = 1000.0
@@ -110,23 +115,10 @@ def _spin(nodes: list[Node], until: Source | None) -> None:
         pass
 
 
-def _proc_cpu_s(pids: list[int]) -> float:
-    total, tick = 0.0, os.sysconf('SC_CLK_TCK')
-    for pid in pids:
-        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-        total += (int(fields[11]) + int(fields[12])) / tick
-    return total
-
-
-def _quantile(values: list[int], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(q * len(ordered)))] * 1e-6
-
-
 def _figures(source: Source, cpu_cores: float) -> dict[str, float]:
     return {'applied': source.applied / max(1, source.ticks),
-            'latency_median_ms': _quantile(source.latencies_ns, 0.5),
-            'latency_p99_ms': _quantile(source.latencies_ns, 0.99),
+            'latency_median_ms': percentile(source.latencies_ns, 50.0) * 1e-6,
+            'latency_p99_ms': percentile(source.latencies_ns, 99.0) * 1e-6,
             'cpu_cores': cpu_cores}
 
 
@@ -153,9 +145,9 @@ def run_processes(seconds: float) -> dict[str, float]:
         while not source.done:
             executor.spin_once(timeout_sec=0.1)
             if source.t0 and not marks:
-                marks.append(_proc_cpu_s(pids))
+                marks.append(proc_cpu_s(pids))
             if source.t1 and len(marks) == 1:
-                marks.append(_proc_cpu_s(pids))
+                marks.append(proc_cpu_s(pids))
         relay_cores = (marks[1] - marks[0]) / (source.t1 - source.t0)
         own_cores = (source.cpu1 - source.cpu0) / (source.t1 - source.t0)
         return _figures(source, relay_cores + own_cores)

@@ -81,14 +81,16 @@ class StateEstimator(Node):
     def _build(self, config: Config) -> None:
         self._design = (config.model, config.estimator, config.encoder, config.dt_s)
         self.estimator = make_estimator(*self._design)
+        self._apply_settings()
+
+    def _apply_settings(self) -> None:
+        """The node settings, which leave the estimate running: input sync, input age."""
         self.waits_for_input = self._waits_for_input()
         self._max_age_ns = int(round(self.params.values['safety.max_input_age_s'] * 1e9))
 
     def _rebuild(self, config: Config, values: dict[str, Any]) -> None:
         if (config.model, config.estimator, config.encoder, config.dt_s) == self._design:
-            # Only a node setting (input age, input_sync): the estimate runs on.
-            self.waits_for_input = self._waits_for_input()
-            self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
+            self._apply_settings()  # only a node setting changed: the estimate runs on
             return
         self._build(config)
         self.get_logger().info('estimator redesigned; it re-initialises on the next sample')

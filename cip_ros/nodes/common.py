@@ -76,6 +76,7 @@ def resettable_timer_clock() -> Clock:
     """
     return Clock(clock_type=ClockType.STEADY_TIME)
 
+
 SPIN_WAIT_S = 0.1
 """Longest single wait of a node process's executor before it checks for shutdown (s)."""
 
@@ -84,10 +85,10 @@ FASTDDS_TRANSPORTS = 'UDPv4'
 otherwise. With Fast DDS's default, which adds shared memory, a SIGKILLed controller
 froze the process of the estimator and stepper driver in 2 of 11 fault-test runs (the
 cart stopped 0.5 and 1.0 s late, against its 0.17 s bound); over UDP alone, 0 of 23.
-Shared memory's port health check, which can block a publisher for its 1000 ms
-timeout, is the suspected cause. Such stalls were still seen over UDP in full test
-runs (see SPIN_WAIT_S). Loopback UDP gave the same five-process latency here; within
-one process Fast DDS delivers intra-process either way."""
+Those runs could not tell a frozen process from samples lost to the test's probe; both
+were seen over UDP later (see "Known problem" in the README), so shared memory is no
+longer the suspected cause. Loopback UDP gave the same five-process latency here;
+within one process Fast DDS delivers intra-process either way."""
 
 
 def spec(name: str, default: Any, units: str, description: str, *,
@@ -362,9 +363,9 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         future = future if future is not None else Future[bool]()
         # With a timeout: the EventsExecutor's spin() and untimed spin_until_future_complete
         # poll, keeping a quarter of a core busy on an idle node; timed waits sleep. The
-        # timeout is short because a process of the real-time rig was seen to stall for
-        # 0.49, 1.0 and 2.0 s (multiples of the 0.5 s it was) after a peer process was
-        # killed; whether the wait itself stalls is not established.
+        # timeout was cut from 0.5 s when stalls of 0.49, 1.0 and 2.0 s after a peer was
+        # killed looked like multiples of it; a later 1 s, then 2 s pause with the
+        # interpreter lock held (see the README) is not this wait.
         while rclpy.ok() and not future.done():
             executor.spin_until_future_complete(future, timeout_sec=SPIN_WAIT_S)
         if future.done() and future.result() is False:

@@ -16,8 +16,8 @@ Two time modes:
   ramps the rate down at the stepper's acceleration limit (0 keeps the last rate). A
   command the stepper driver issues on its own, its watchdog's stop ramp, carries a
   stamp that is no sample's; it is applied too, and counted as a missed cycle of the
-  loop. The end-to-end latency of
-  every reply (its arrival minus its sample's stamp) is kept and logged at the end.
+  loop. The end-to-end latency of every reply (its arrival minus its sample's stamp)
+  is kept and logged at the end.
   A tick more than a quarter period late (``overruns``) restarts the timer's period,
   so the next sample comes a full period later rather than a catch-up tick a fraction
   of a period after it, which no reply could meet; simulated time (one period per

@@ -66,6 +66,7 @@ from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config, StepperConfig
+from cip_ros.core.records import StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.safety import ArmState, Health, HealthReport, SAFETY_SPECS, stop_time_bound_s
 from cip_ros.core.scenarios import Scenario
@@ -402,6 +403,46 @@ def test_stepper_watchdog_and_rail_limits_on_a_realtime_rig() -> None:
     assert np.max(np.abs(truth[:, 2])) <= 1.0
     assert int(report.value('limited_samples')) > 0
     assert truth[-1, 1] > held[-1, 1]  # moved back inwards
+
+
+def test_the_pulse_timeout_counts_silent_samples_not_wall_time() -> None:
+    """A pause of the plant's own process is no silence of the stepper driver.
+
+    The pulse generator's timeout is judged in simulated time: ticks in a row without a
+    command. A tick that comes late after a command (here 0.12 s of wall time, more than
+    ``safety.pulse_timeout_s``) holds the rate; only that many silent ticks ramp it down.
+    """
+    with ros_context(private_domain_id()) as context:
+        plant = PlantSim(context=context, cli_args=[
+            '--ros-args', '-p', 'mode:=realtime', '-p', 'duration_s:=-1.0'])
+        try:
+            plant._timer.cancel()  # the test ticks the plant itself, without an executor
+            plant._started = True
+            rate_hz = 0.2 / plant.plant.m_per_microstep  # 0.2 m/s
+            command = StepperCommand(rate_hz, 0, 0.0, False, False)
+            plant._on_command(conv.stepper_to_msg(command, _stamp(1)))
+            plant._realtime_tick()
+            assert plant._rate_hz == rate_hz
+            time.sleep(0.12)
+            plant._realtime_tick()
+            assert (plant.pulse_timeout_samples, plant._rate_hz) == (0, rate_hz)
+            config = plant.params.config
+            timeout_samples = round(plant.params.values['safety.pulse_timeout_s']
+                                    * config.sample_rate_hz)
+            for _ in range(timeout_samples - 1):
+                plant._realtime_tick()
+            assert (plant.pulse_timeout_samples, plant._rate_hz) == (0, rate_hz)
+            plant._realtime_tick()  # one silent sample more than the timeout: one ramp step
+            ramp_m_s = config.stepper.max_acceleration_m_s2 * config.dt_s
+            assert plant.pulse_timeout_samples == 1
+            assert plant._rate_hz * plant.plant.m_per_microstep == pytest.approx(0.2 - ramp_m_s)
+            # A command again: the rate it carries, and the count of silence starts anew.
+            plant._on_command(conv.stepper_to_msg(command, _stamp(2)))
+            plant._realtime_tick()
+            plant._realtime_tick()
+            assert (plant.pulse_timeout_samples, plant._rate_hz) == (1, rate_hz)
+        finally:
+            plant.destroy_node()
 
 
 def test_runtime_changes_are_validated_by_every_node(monkeypatch: pytest.MonkeyPatch) -> None:

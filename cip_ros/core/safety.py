@@ -79,8 +79,9 @@ SAFETY_SPECS: dict[str, ParameterSpec] = {s.name: s for s in (
           high=10.0),
     _spec('safety.pulse_timeout_s', 0.05, 's', 'plant_sim real time: like a pulse '
           'generator with a command timeout, ramp the step rate to 0 at '
-          'stepper.max_acceleration_m_s2 once no stepper command has come for this long '
-          '(0 = keep the last rate, as a bare pulse generator does)', low=0.0, high=10.0),
+          'stepper.max_acceleration_m_s2 once no stepper command has come for this long, '
+          'counted in samples (0 = keep the last rate, as a bare pulse generator does)',
+          low=0.0, high=10.0),
     _spec('safety.stall_timeout_s', 5.0, 's', 'plant_sim lockstep: end the run with an '
           'error when the loop has given no command for this long (0 = wait forever)',
           low=0.0),

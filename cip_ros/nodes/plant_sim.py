@@ -12,8 +12,10 @@ Two time modes:
   sample just ending (in its own cycle), else a late reply to an older sample (applied
   and counted as late), else nothing new (the previous rate is held and the cycle
   counted as missed; reported each diagnostics period). Like a pulse generator with a
-  command timeout, once no stepper command has come for ``safety.pulse_timeout_s`` it
-  ramps the rate down at the stepper's acceleration limit (0 keeps the last rate). A
+  command timeout, once no stepper command has come for ``safety.pulse_timeout_s`` of
+  simulated time (that many ticks in a row without one, so a pause of the plant's own
+  process does not count as the stepper driver's silence) it ramps the rate down at the
+  stepper's acceleration limit (0 keeps the last rate). A
   command the stepper driver issues on its own, its watchdog's stop ramp, carries a
   stamp that is no sample's; it is applied too, and counted as a missed cycle of the
   loop. The end-to-end latency of every reply (its arrival minus its sample's stamp)
@@ -142,9 +144,12 @@ class PlantSim(Node):
         self.unsolicited_commands = 0
         self.overruns = 0
         self.pulse_timeout_samples = 0  # real time: samples ramped down with no command
-        self._pulse_timeout_ns = int(values['safety.pulse_timeout_s'] * 1e9)
+        # Real time: ticks in a row without a stepper command before the pulse generator
+        # ramps down (0 = never); counted in ticks, one simulated sample each.
+        timeout_s = float(values['safety.pulse_timeout_s'])
+        self._pulse_timeout_ticks = math.ceil(timeout_s * config.sample_rate_hz - 1e-9)
         self._ramp_m_s = config.stepper.max_acceleration_m_s2 * config.dt_s  # per sample
-        self._last_command_ns = 0  # real time: wall clock of the newest stepper command
+        self._silent_ticks = 0  # real time: ticks since the newest stepper command
         self._pulse_ramping = False
         self.longest_tick_interval_ns = 0  # real time, since the start
         self.paused_ns = 0  # real time: sum of tick intervals beyond two periods, less one
@@ -258,8 +263,6 @@ class PlantSim(Node):
                 self.monitor.output(stamp)
             self._last_command = (stamp, rate, total)
             self._received += 1
-            self._last_command_ns = time.time_ns()
-            self._pulse_ramping = False
             return
         if not self._started or stamp != self._stamp_ns or self.finished.done():
             return  # a stale or repeated reply
@@ -334,6 +337,8 @@ class PlantSim(Node):
                 stamp, self._rate_hz, total = command
                 self.superseded_commands += self._received - self._applied_received - 1
                 self._applied_received = self._received
+                self._silent_ticks = 0
+                self._pulse_ramping = False
                 if stamp == self._stamp_ns:
                     self.applied_samples += 1
                     self.in_time_samples += 1
@@ -346,7 +351,8 @@ class PlantSim(Node):
             else:
                 # Nothing new: the pulse generator keeps its previous rate, or after its
                 # timeout ramps it down.
-                self._pulse_timeout(now_ns)
+                self._silent_ticks += 1
+                self._pulse_timeout()
                 total = self.plant.total_microsteps + int(round(self._rate_hz
                                                                 * self.plant.dt_s))
                 self.missed_samples += 1
@@ -360,16 +366,17 @@ class PlantSim(Node):
         self._remember(now_ns)
         self._publish_sample()
 
-    def _pulse_timeout(self, now_ns: int) -> None:
-        """After ``safety.pulse_timeout_s`` without a command, slow the rate by one sample."""
-        timeout = self._pulse_timeout_ns
-        if timeout <= 0 or self._rate_hz == 0.0 or now_ns - self._last_command_ns <= timeout:
+    def _pulse_timeout(self) -> None:
+        """Past ``safety.pulse_timeout_s`` of silent ticks, slow the rate by one sample's ramp."""
+        limit = self._pulse_timeout_ticks
+        if limit <= 0 or self._rate_hz == 0.0 or self._silent_ticks <= limit:
             return
         m_per_step = self.plant.m_per_microstep
         if not self._pulse_ramping:
             self._pulse_ramping = True
             self.get_logger().warning(
-                f'no stepper command for {(now_ns - self._last_command_ns) * 1e-9:.3f} s > '
+                f'no stepper command for {self._silent_ticks} samples '
+                f'({self._silent_ticks * self.dt_ns * 1e-9:.3f} s of simulated time) > '
                 f'safety.pulse_timeout_s: the pulse generator ramps the cart to a stop from '
                 f'{self._rate_hz * m_per_step:.3f} m/s')
         speed = max(0.0, abs(self._rate_hz) * m_per_step - self._ramp_m_s)

@@ -31,12 +31,8 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from cip_ros.nodes.common import (
-    FASTDDS_TRANSPORTS,
-    LOOP_PUBLISHER_QOS,
-    LOOP_SUBSCRIBER_QOS,
-    percentile,
-)
+from cip_ros.nodes.common import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS, percentile
+from cip_ros.nodes.transport import choose_transport
 
 HOPS = 5
 RATE_HZ = 1000.0
@@ -166,7 +162,7 @@ def main() -> None:
     parser.add_argument('--layout', choices=('processes', 'composed'), default='processes')
     parser.add_argument('--role', type=int, help=argparse.SUPPRESS)  # a relay process
     args = parser.parse_args()
-    os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', FASTDDS_TRANSPORTS)
+    choose_transport(os.environ)
     if args.role is not None:
         rclpy.init()
         try:

@@ -321,6 +321,15 @@ def stop_time_s(truth: np.ndarray, since_ns: int) -> float:
     return float((after[first_still, 0] - since_ns) * 1e-9)
 
 
+def thread_names(pid: int) -> set[str]:
+    """Names of a process's threads; Fast DDS names its transports' dds.udp.*, dds.shm.*."""
+    names = set()
+    for task in Path(f'/proc/{pid}/task').iterdir():
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            names.add((task / 'comm').read_text().strip())
+    return names
+
+
 def fastdds_shm_clean() -> None:
     """Remove the shared-memory files Fast DDS leaves behind after a SIGKILL (zombies only).
 

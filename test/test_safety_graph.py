@@ -51,6 +51,7 @@ from graph_tools import (
     start_composed,
     stop_all,
     stop_time_s,
+    thread_names,
 )
 import numpy as np
 import pytest
@@ -667,6 +668,7 @@ def _faults(tmp: Path) -> Session:
     events: dict[str, Any] = {'bag': bag}
     with running_graph(tmp, ('controller',), record=bag) as (probe, executor, procs, logs):
         _wait_balanced(probe, executor)
+        events['threads'] = {name: thread_names(p.pid) for name, p in procs.items()}
         # NaN and malformed messages into every consumer of the loop, 10 rounds.
         # (With the loop publishers' QoS, so the recorder records the injected ones too.)
         pubs = {t: probe.create_publisher(JointState, t, LOOP_PUBLISHER_QOS)
@@ -800,6 +802,26 @@ def _settle_after_kill(probe: FaultProbe, executor: EventsExecutor) -> None:
                       3.0), 'no plant report after the cart stood'
 
 
+def test_node_processes_use_no_shared_memory_under_localhost_discovery(
+        faults_session: Session) -> None:
+    """Localhost-only discovery, but over loopback UDP, without shared memory.
+
+    The module runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, for which rmw_fastrtps
+    adds Fast DDS's shared memory; the cip_ros processes run that discovery from their
+    loopback UDP profile instead (cip_ros.nodes.transport). The test process is a plain
+    LOCALHOST participant, with shared memory: that it got the loop's samples shows the
+    two kinds talk.
+    """
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    threads = faults_session.events['threads']
+    assert set(threads) == {'rig', 'controller', 'recorder'}
+    for name, names in threads.items():
+        assert any(n.startswith('dds.udp.') for n in names), (name, sorted(names))
+        assert not any(n.startswith('dds.shm') for n in names), (name, sorted(names))
+    assert any(n.startswith('dds.shm') for n in thread_names(os.getpid()))
+    assert len(faults_session.probe.truth) > 1000
+
+
 def test_killed_controller_stops_the_cart_within_the_bound(faults_session: Session) -> None:
     s = faults_session
     stop = stop_time_s(s.probe.truth_array(), s.events['kill_ns'])
@@ -808,9 +830,10 @@ def test_killed_controller_stops_the_cart_within_the_bound(faults_session: Sessi
     assert stop - _plant_pause_s(s) <= STOP_BOUND_S, (stop, _pauses(s))
     stepper = s.events['reports_after_kill']['/cip/stepper_driver']
     assert stepper.value('watchdog') == 'stopped' and stepper.level is Health.WARN
-    # The plant reports that the loop misses its samples.
+    # The plant reports that the loop misses its samples: every one of a period (how many
+    # the period had depends on pauses of the plant's process, not on the loop).
     plant = s.events['reports_after_kill']['/cip/plant_sim']
-    assert int(plant.value('missed_last_period')) > 0.8 * RATE_HZ
+    assert int(plant.value('missed_last_period')) == int(plant.value('samples_last_period')) > 0
     assert plant.level is Health.WARN
     assert 'the loop missed' in s.logs['rig']
     # The longest tick interval is at least the mean one, the period.

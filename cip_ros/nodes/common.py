@@ -30,6 +30,7 @@ from rclpy.exceptions import (
 )
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.impl.rcutils_logger import RcutilsLogger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -37,6 +38,7 @@ from rclpy.task import Future
 
 from cip_ros.core.config import check_value, Config, from_flat, parameter_specs, ParameterSpec
 from cip_ros.core.errors import CipError, ConfigError
+from cip_ros.nodes.transport import transport_chosen
 
 # Loop publishers keep 1000 samples (1 s) so a reliable recorder that falls behind
 # or loses packets for a while still gets every message retransmitted (the fault tests
@@ -79,16 +81,6 @@ def resettable_timer_clock() -> Clock:
 
 SPIN_WAIT_S = 0.1
 """Longest single wait of a node process's executor before it checks for shutdown (s)."""
-
-FASTDDS_TRANSPORTS = 'UDPv4'
-"""Fast DDS transports of a cip_ros process, unless FASTDDS_BUILTIN_TRANSPORTS says
-otherwise. With Fast DDS's default, which adds shared memory, a SIGKILLed controller
-froze the process of the estimator and stepper driver in 2 of 11 fault-test runs (the
-cart stopped 0.5 and 1.0 s late, against its 0.17 s bound); over UDP alone, 0 of 23.
-Those runs could not tell a frozen process from samples lost to the test's probe; both
-were seen over UDP later (see "Known problem" in the README), so shared memory is no
-longer the suspected cause. Loopback UDP gave the same five-process latency here;
-within one process Fast DDS delivers intra-process either way."""
 
 
 def spec(name: str, default: Any, units: str, description: str, *,
@@ -298,15 +290,19 @@ class _RclpyHandler(logging.Handler):
         self._logger = node.get_logger()
 
     def emit(self, record: logging.LogRecord) -> None:
-        message = self.format(record)
-        if record.levelno >= logging.ERROR:
-            self._logger.error(message)
-        elif record.levelno >= logging.WARNING:
-            self._logger.warning(message)
-        elif record.levelno >= logging.INFO:
-            self._logger.info(message)
-        else:
-            self._logger.debug(message)
+        log_at(self._logger, record.levelno, self.format(record))
+
+
+def log_at(logger: RcutilsLogger, level: int, message: str) -> None:
+    """Log ``message`` to an rclpy logger at a ``logging`` level."""
+    if level >= logging.ERROR:
+        logger.error(message)
+    elif level >= logging.WARNING:
+        logger.warning(message)
+    elif level >= logging.INFO:
+        logger.info(message)
+    else:
+        logger.debug(message)
 
 
 def route_core_logging(node: Node) -> None:
@@ -344,8 +340,14 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
     with the parameter, value and limit, is printed); 2 when ``until`` completed with
     False (the run failed, for example a lock-step loop that stalled).
     """
-    os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', FASTDDS_TRANSPORTS)
-    rclpy.init(args=args)
+    with transport_chosen(os.environ) as (level, transport):
+        rclpy.init(args=args)
+        log_at(rclpy.logging.get_logger('cip_ros.transport'), level, transport)
+        return _spin(factories, until)
+
+
+def _spin(factories: Sequence[Callable[[], Node]],
+          until: Callable[[Sequence[Node]], Future[bool] | None] | None) -> int:
     nodes: list[Node] = []
     code = 0
     try:
@@ -364,8 +366,8 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         # With a timeout: the EventsExecutor's spin() and untimed spin_until_future_complete
         # poll, keeping a quarter of a core busy on an idle node; timed waits sleep. The
         # timeout was cut from 0.5 s when stalls of 0.49, 1.0 and 2.0 s after a peer was
-        # killed looked like multiples of it; a later 1 s, then 2 s pause with the
-        # interpreter lock held (see the README) is not this wait.
+        # killed looked like multiples of it; they were not this wait but sends blocked
+        # in Fast DDS's shared memory (cip_ros.nodes.transport).
         while rclpy.ok() and not future.done():
             executor.spin_until_future_complete(future, timeout_sec=SPIN_WAIT_S)
         if future.done() and future.result() is False:

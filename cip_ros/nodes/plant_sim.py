@@ -456,7 +456,8 @@ class PlantSim(Node):
         return level, message, [
             ('mode', self.mode), ('sample', self.plant.sample),
             ('applied_samples', self.applied_samples), ('missed_samples', self.missed_samples),
-            ('missed_last_period', missed), ('in_time_samples', self.in_time_samples),
+            ('missed_last_period', missed), ('samples_last_period', ticks),
+            ('in_time_samples', self.in_time_samples),
             ('late_commands', self.late_commands),
             ('superseded_commands', self.superseded_commands),
             ('unsolicited_commands', self.unsolicited_commands),

@@ -15,7 +15,15 @@ import subprocess
 import sys
 import time
 
-from graph_tools import fresh_domain_id, Probe, ROOT, ros_context, ros_env, stop_all
+from graph_tools import (
+    fresh_domain_id,
+    Probe,
+    ROOT,
+    ros_context,
+    ros_env,
+    stop_all,
+    thread_names,
+)
 import numpy as np
 import pytest
 import rclpy
@@ -84,6 +92,36 @@ def test_ros2_run_controller_with_alpha(colcon_install: Path, tmp_path: Path) ->
     np.testing.assert_allclose(k, surface.lqr.k, rtol=1e-12)
     np.testing.assert_allclose(c, surface.c, rtol=1e-12)
     assert proc.returncode == 0, (tmp_path / 'controller.log').read_text()
+
+
+def test_an_installed_node_runs_localhost_discovery_over_loopback_udp(
+        colcon_install: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An installed node under LOCALHOST discovery runs no shared-memory transport.
+
+    The Fast DDS profile is installed with the package, and a node started with
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST uses it.
+    """
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    log = tmp_path / 'controller.log'
+    domain = fresh_domain_id()
+    proc = ros2_run(colcon_install, 'controller', [], domain, log)
+    try:
+        deadline = time.monotonic() + 30.0
+        while 'loopback UDP' not in log.read_text() and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        time.sleep(1.0)  # the node's participant and its transports are up
+        names = thread_names(proc.pid)
+    finally:
+        stop_all([proc])
+    text = log.read_text()
+    assert 'fastdds_loopback_udp.xml' in text, text
+    assert any(n.startswith('dds.udp.') for n in names), sorted(names)
+    assert not any(n.startswith('dds.shm') for n in names), sorted(names)
+    # Nor multicast discovery (the domain's multicast port, RTPS's 7400 + 250 d): the
+    # profile, not only UDP, is in use.
+    assert f'dds.udp.{7400 + 250 * domain}' not in names, sorted(names)
+    assert proc.returncode == 0, text
 
 
 def _observe(domain: int, until_exit: subprocess.Popen[bytes], timeout: float) -> Probe:

@@ -794,7 +794,8 @@ def _settle_after_kill(probe: FaultProbe, executor: EventsExecutor) -> None:
     """Wait for a standing cart, then for a plant report made after that.
 
     Long enough for the pauses of the rig process seen right after a kill (1 s, then
-    2 s), so the stop and the plant's ``paused_ms`` are both in.
+    2 s, while these tests ran over shared memory; see cip_ros.nodes.transport), so the
+    stop and the plant's ``paused_ms`` are both in should a loaded machine pause it.
     """
     spin_until(executor, lambda: probe.truth[-1][2] == 0.0, 8.0)
     still = time.time_ns()

@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 import xml.etree.ElementTree as ET
 
 import pytest
 
-from cip_ros.nodes.transport import choose_transport, FASTDDS_TRANSPORTS, LOOPBACK_UDP_PROFILE
+from cip_ros.nodes import transport
+from cip_ros.nodes.transport import (
+    choose_transport,
+    FASTDDS_TRANSPORTS,
+    LOOPBACK_UDP_PROFILE,
+    transport_chosen,
+)
 
 
 def test_default_is_udp_only_and_a_set_builtin_transport_is_kept() -> None:
@@ -43,6 +50,23 @@ def test_localhost_discovery_with_the_users_own_choice_is_left_with_a_warning(
     assert env == before
     assert level == logging.WARNING
     assert f'{name}={value}' in message and 'shared memory' in message
+
+
+def test_localhost_discovery_without_the_profile_file_is_left_with_a_warning(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setattr(transport, 'LOOPBACK_UDP_PROFILE', tmp_path / 'missing.xml')
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    level, message = choose_transport(env)
+    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    assert level == logging.WARNING and 'missing.xml missing' in message
+
+
+def test_the_environment_is_restored_after_the_context() -> None:
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'HOME': '/root'}
+    with transport_chosen(env) as (level, _):
+        assert level == logging.INFO and env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
+        assert env['FASTDDS_BUILTIN_TRANSPORTS'] == 'UDPv4'
+    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'HOME': '/root'}
 
 
 def test_another_rmw_is_left_alone() -> None:

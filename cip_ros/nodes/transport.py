@@ -53,6 +53,8 @@ def choose_transport(environ: MutableMapping[str, str]) -> tuple[int, str]:
     chosen = [f'{name}={environ[name]}' for name in _CHOICES if environ.get(name)]
     if builtin not in (None, FASTDDS_TRANSPORTS):
         chosen.append(f'FASTDDS_BUILTIN_TRANSPORTS={builtin}')
+    if not LOOPBACK_UDP_PROFILE.is_file():
+        chosen.append(f'{LOOPBACK_UDP_PROFILE} missing (an incomplete install)')
     if chosen:
         return logging.WARNING, (
             f'ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST with {", ".join(chosen)}: transports '

@@ -18,6 +18,7 @@ runs the five nodes in one process on one executor, for comparison.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import signal
 import statistics
@@ -162,7 +163,9 @@ def main() -> None:
     parser.add_argument('--layout', choices=('processes', 'composed'), default='processes')
     parser.add_argument('--role', type=int, help=argparse.SUPPRESS)  # a relay process
     args = parser.parse_args()
-    choose_transport(os.environ)
+    level, transport = choose_transport(os.environ)
+    if args.role is None and level >= logging.INFO:
+        print(transport, file=sys.stderr)
     if args.role is not None:
         rclpy.init()
         try:

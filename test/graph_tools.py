@@ -179,7 +179,7 @@ def _compose_main(argv: list[str]) -> int:
         plants = [n for n in nodes if isinstance(n, PlantSim)]
         return plants[0].finished if plants else None
 
-    return spin_nodes(classes, ['graph_tools', *argv[cut:]], until=finished)
+    return spin_nodes(classes, ['graph_tools', *argv[cut:]], until=finished, fresh_process=True)
 
 
 def spin_until(executor: Executor, condition: Callable[[], bool], timeout_s: float) -> bool:
@@ -328,6 +328,11 @@ def thread_names(pid: int) -> set[str]:
         with contextlib.suppress(OSError):  # a thread that ended meanwhile
             names.add((task / 'comm').read_text().strip())
     return names
+
+
+def fastdds_transports(names: set[str]) -> set[str]:
+    """Fast DDS transports ('udp', 'shm') running in a process, from its thread names."""
+    return {kind for kind in ('udp', 'shm') if any(n.startswith(f'dds.{kind}') for n in names)}
 
 
 def fastdds_shm_clean() -> None:

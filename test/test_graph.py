@@ -16,6 +16,7 @@ import sys
 import time
 
 from graph_tools import (
+    fastdds_transports,
     fresh_domain_id,
     Probe,
     ROOT,
@@ -106,18 +107,20 @@ def test_an_installed_node_runs_localhost_discovery_over_loopback_udp(
     domain = fresh_domain_id()
     proc = ros2_run(colcon_install, 'controller', [], domain, log)
     try:
+        # The participant, and its transports' threads, come with the first node.
         deadline = time.monotonic() + 30.0
-        while 'loopback UDP' not in log.read_text() and time.monotonic() < deadline:
+        names = thread_names(proc.pid)
+        while not fastdds_transports(names) and time.monotonic() < deadline:
             assert proc.poll() is None, log.read_text()
             time.sleep(0.1)
-        time.sleep(1.0)  # the node's participant and its transports are up
+            names = thread_names(proc.pid)
+        time.sleep(0.5)  # all of them
         names = thread_names(proc.pid)
     finally:
         stop_all([proc])
     text = log.read_text()
     assert 'fastdds_loopback_udp.xml' in text, text
-    assert any(n.startswith('dds.udp.') for n in names), sorted(names)
-    assert not any(n.startswith('dds.shm') for n in names), sorted(names)
+    assert fastdds_transports(names) == {'udp'}, sorted(names)
     # Nor multicast discovery (the domain's multicast port, RTPS's 7400 + 250 d): the
     # profile, not only UDP, is in use.
     assert f'dds.udp.{7400 + 250 * domain}' not in names, sorted(names)

@@ -241,8 +241,9 @@ def test_realtime_plant_runs_each_interval_at_the_newest_command(
         assert stats['latency_median_ms'] > 0.5  # a whole tick, less the timer's jitter
     else:
         assert stats['in_time'] > 0.8 * stats['cycles'] and stats['late'] < 0.1 * 1000
-        # Within the tick it answers (1 ms): 0.2 ms in a typical run, 0.51 ms seen under load.
-        assert stats['latency_median_ms'] < 1.0
+        # Well inside the tick it answers (1 ms), below a late reply's whole tick: 0.2 ms
+        # in a typical run, 0.51 ms seen under load.
+        assert stats['latency_median_ms'] < 0.8
     # Each applied command sets the plant's count to the stub's: near 2 per sample (the
     # stub answered the held samples before the start too).
     assert plant.held_samples >= 1

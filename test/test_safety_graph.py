@@ -39,6 +39,7 @@ from geometry_msgs.msg import AccelStamped
 from graph_tools import (
     call,
     fastdds_shm_clean,
+    fastdds_transports,
     FaultProbe,
     LOCAL_DISCOVERY,
     private_domain_id,
@@ -430,10 +431,10 @@ def test_the_pulse_timeout_counts_silent_samples_not_wall_time() -> None:
             config = plant.params.config
             timeout_samples = round(plant.params.values['safety.pulse_timeout_s']
                                     * config.sample_rate_hz)
-            for _ in range(timeout_samples - 1):
+            for _ in range(timeout_samples - 2):
                 plant._realtime_tick()
             assert (plant.pulse_timeout_samples, plant._rate_hz) == (0, rate_hz)
-            plant._realtime_tick()  # one silent sample more than the timeout: one ramp step
+            plant._realtime_tick()  # the timeout's worth of silent samples: one ramp step
             ramp_m_s = config.stepper.max_acceleration_m_s2 * config.dt_s
             assert plant.pulse_timeout_samples == 1
             assert plant._rate_hz * plant.plant.m_per_microstep == pytest.approx(0.2 - ramp_m_s)
@@ -716,8 +717,9 @@ def _faults(tmp: Path) -> Session:
         events['kill_ns'] = time.time_ns()
         procs['controller'].send_signal(signal.SIGKILL)
         _settle_after_kill(probe, executor)
-        # Reports that cover a whole period after the kill.
-        since = events['kill_ns'] + int(1.1e9)
+        # Reports whose whole period is after the kill: one received 2.1 s after it was
+        # made at least 1 s after it unless delivered more than 1.1 s late.
+        since = events['kill_ns'] + int(2.1e9)
         assert spin_until(executor, lambda: probe.report('/cip/plant_sim', since) is not None
                           and probe.report('/cip/stepper_driver', since) is not None, 5.0)
         events['reports_after_kill'] = {n: probe.report(n, since) for n in NODES}
@@ -817,9 +819,8 @@ def test_node_processes_use_no_shared_memory_under_localhost_discovery(
     threads = faults_session.events['threads']
     assert set(threads) == {'rig', 'controller', 'recorder'}
     for name, names in threads.items():
-        assert any(n.startswith('dds.udp.') for n in names), (name, sorted(names))
-        assert not any(n.startswith('dds.shm') for n in names), (name, sorted(names))
-    assert any(n.startswith('dds.shm') for n in thread_names(os.getpid()))
+        assert fastdds_transports(names) == {'udp'}, (name, sorted(names))
+    assert 'shm' in fastdds_transports(thread_names(os.getpid()))
     assert len(faults_session.probe.truth) > 1000
 
 

@@ -11,7 +11,9 @@ import pytest
 from cip_ros.nodes import transport
 from cip_ros.nodes.transport import (
     choose_transport,
+    CWD_PROFILE,
     FASTDDS_TRANSPORTS,
+    localhost_discovery,
     LOOPBACK_UDP_PROFILE,
     transport_chosen,
 )
@@ -26,15 +28,45 @@ def test_default_is_udp_only_and_a_set_builtin_transport_is_kept() -> None:
     assert env == {'FASTDDS_BUILTIN_TRANSPORTS': 'SHM', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}
 
 
-@pytest.mark.parametrize('builtin', [None, 'UDPv4'])
-def test_localhost_discovery_runs_from_the_loopback_udp_profile(builtin: str | None) -> None:
-    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-    if builtin:
-        env['FASTDDS_BUILTIN_TRANSPORTS'] = builtin
+@pytest.mark.parametrize('given, extra', [
+    ('LOCALHOST', {}),
+    ('LOCALHOST', {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}),
+    ('LOCALHOST', {'FASTDDS_DEFAULT_PROFILES_FILE': str(LOOPBACK_UDP_PROFILE)}),
+    ('localhost', {}),  # rcl takes a value it does not know for LOCALHOST
+])
+def test_localhost_discovery_runs_from_the_loopback_udp_profile(
+        given: str, extra: dict[str, str], monkeypatch: pytest.MonkeyPatch,
+        tmp_path: Path) -> None:
+    monkeypatch.chdir(tmp_path)
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': given, **extra}
+    assert localhost_discovery(env)
     level, message = choose_transport(env)
     assert level == logging.INFO and 'loopback UDP' in message
     assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
     assert env['FASTDDS_DEFAULT_PROFILES_FILE'] == str(LOOPBACK_UDP_PROFILE)
+
+
+@pytest.mark.parametrize('given', ['', 'OFF', 'SUBNET', 'SYSTEM_DEFAULT'])
+def test_other_discovery_ranges_are_not_localhost(given: str) -> None:
+    assert not localhost_discovery({'ROS_AUTOMATIC_DISCOVERY_RANGE': given})
+    assert not localhost_discovery({})
+
+
+def test_localhost_discovery_in_a_larger_program_is_left_to_rmw_fastrtps() -> None:
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    level, message = choose_transport(env, fresh_process=False)
+    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    assert level == logging.INFO and 'shared memory included' in message
+
+
+def test_a_profile_in_the_working_directory_is_the_users_choice(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    (tmp_path / CWD_PROFILE).write_text('<dds/>')
+    monkeypatch.chdir(tmp_path)
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    level, message = choose_transport(env)
+    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    assert level == logging.WARNING and CWD_PROFILE in message
 
 
 @pytest.mark.parametrize('name, value', [
@@ -65,7 +97,6 @@ def test_the_environment_is_restored_after_the_context() -> None:
     env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'HOME': '/root'}
     with transport_chosen(env) as (level, _):
         assert level == logging.INFO and env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
-        assert env['FASTDDS_BUILTIN_TRANSPORTS'] == 'UDPv4'
     assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'HOME': '/root'}
 
 

@@ -333,14 +333,17 @@ def percentile(values: Sequence[float], q: float) -> float:
 
 
 def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
-               until: Callable[[Sequence[Node]], Future[bool] | None] | None = None) -> int:
+               until: Callable[[Sequence[Node]], Future[bool] | None] | None = None, *,
+               fresh_process: bool = False) -> int:
     """Create nodes, spin them on one EventsExecutor, shut down cleanly.
 
     Returns the process exit code: 0; 1 when a node could not start (the reason,
     with the parameter, value and limit, is printed); 2 when ``until`` completed with
     False (the run failed, for example a lock-step loop that stalled).
+    ``fresh_process``: an executable's own first ROS context, so that the Fast DDS
+    transport can be chosen in full (cip_ros.nodes.transport).
     """
-    with transport_chosen(os.environ) as (level, transport):
+    with transport_chosen(os.environ, fresh_process) as (level, transport):
         rclpy.init(args=args)
         log_at(rclpy.logging.get_logger('cip_ros.transport'), level, transport)
         return _spin(factories, until)

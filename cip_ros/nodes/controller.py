@@ -268,7 +268,7 @@ class ControllerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the controller."""
-    return spin_nodes([ControllerNode], args)
+    return spin_nodes([ControllerNode], args, fresh_process=True)
 
 
 if __name__ == '__main__':

@@ -91,7 +91,7 @@ class EncoderDriver(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the encoder driver."""
-    return spin_nodes([EncoderDriver], args)
+    return spin_nodes([EncoderDriver], args, fresh_process=True)
 
 
 if __name__ == '__main__':

@@ -5,7 +5,8 @@
 
   What rmw_fastrtps sets up for LOCALHOST, less its shared-memory transport: no
   multicast, discovery by unicast to 127.0.0.1 (32 participants' ports, as rmw_fastrtps
-  uses), and all traffic over UDP bound to the loopback interface. Peers that do use
+  uses). In addition, the UDP transport is bound to the loopback interface (rmw_fastrtps's
+  listens on every interface), so nothing of it leaves the host. Peers that do use
   shared memory talk to this process over UDP.
 -->
 <dds xmlns="http://www.eprosima.com">

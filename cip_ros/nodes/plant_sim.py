@@ -367,9 +367,13 @@ class PlantSim(Node):
         self._publish_sample()
 
     def _pulse_timeout(self) -> None:
-        """Past ``safety.pulse_timeout_s`` of silent ticks, slow the rate by one sample's ramp."""
+        """From ``safety.pulse_timeout_s`` of silent ticks on, slow the rate by one ramp step.
+
+        The ``ceil(timeout * rate)``-th tick in a row without a command is the first one
+        at least the timeout after the tick that applied the last command.
+        """
         limit = self._pulse_timeout_ticks
-        if limit <= 0 or self._rate_hz == 0.0 or self._silent_ticks <= limit:
+        if limit <= 0 or self._rate_hz == 0.0 or self._silent_ticks < limit:
             return
         m_per_step = self.plant.m_per_microstep
         if not self._pulse_ramping:
@@ -476,7 +480,7 @@ class PlantSim(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run plant_sim until its scenario ends (or forever with duration_s < 0)."""
-    return spin_nodes([PlantSim], args, until=_finished)
+    return spin_nodes([PlantSim], args, until=_finished, fresh_process=True)
 
 
 def _finished(nodes: Sequence[Node]) -> Future[bool]:

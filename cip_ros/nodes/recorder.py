@@ -167,7 +167,7 @@ class Recorder(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Record until SIGINT/SIGTERM; the bag is complete on either."""
-    return spin_nodes([Recorder], args)
+    return spin_nodes([Recorder], args, fresh_process=True)
 
 
 if __name__ == '__main__':

@@ -103,7 +103,7 @@ def main(args: list[str] | None = None) -> int:
                                     [Parameter('wait_for_subscribers', value=2)])
     else:
         factories = graph_factories()
-    return spin_nodes(factories, argv, until=plant_finished)
+    return spin_nodes(factories, argv, until=plant_finished, fresh_process=True)
 
 
 if __name__ == '__main__':

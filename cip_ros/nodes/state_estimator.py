@@ -160,7 +160,7 @@ class StateEstimator(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the state estimator."""
-    return spin_nodes([StateEstimator], args)
+    return spin_nodes([StateEstimator], args, fresh_process=True)
 
 
 if __name__ == '__main__':

@@ -340,7 +340,7 @@ class StepperDriverNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the stepper driver."""
-    return spin_nodes([StepperDriverNode], args)
+    return spin_nodes([StepperDriverNode], args, fresh_process=True)
 
 
 if __name__ == '__main__':

@@ -8,7 +8,7 @@ publishes, waits that long. With shared memory the fault tests saw the rig proce
 stop for 1 s (once for 1 s, then 2 s) right after a peer was SIGKILLed, in 4 of about
 220 kills, and a native stack of one such stop shows its publish waiting on that lock;
 a rig's cart would have run on at its last rate meanwhile. Over UDP a dead peer costs
-a send nothing (none in 120 kills).
+a send nothing (none in 180 kills).
 
 - By default ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``, unless the environment sets it.
 - ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (or a value rcl does not know, which it

@@ -19,9 +19,10 @@ a send nothing (none in 180 kills).
   that profile (``SYSTEM_DEFAULT``). Peers that use shared memory (ROS tools with
   ``LOCALHOST``) talk to it over UDP.
 - Where the environment already chose (a profile file of its own, static peers, or
-  another builtin transport), it is left as it is, with a warning under ``LOCALHOST``;
-  so it is for nodes run inside a larger program, whose first participant may have
-  come before them (Fast DDS reads a profile file only then).
+  another builtin transport), it is left as it is, with a warning under ``LOCALHOST``.
+  ``LOCALHOST`` is also left to rmw_fastrtps (logged) for nodes run inside a larger
+  program, whose first participant may have come before them (Fast DDS reads a
+  profile file only then).
 - Another RMW implementation is left alone.
 """
 

@@ -15,11 +15,10 @@ Two time modes:
   command timeout, once no stepper command has come for ``safety.pulse_timeout_s`` of
   simulated time (that many ticks in a row without one, so a pause of the plant's own
   process does not count as the stepper driver's silence) it ramps the rate down at the
-  stepper's acceleration limit (0 keeps the last rate). A
-  command the stepper driver issues on its own, its watchdog's stop ramp, carries a
-  stamp that is no sample's; it is applied too, and counted as a missed cycle of the
-  loop. The end-to-end latency of every reply (its arrival minus its sample's stamp)
-  is kept and logged at the end.
+  stepper's acceleration limit (0 keeps the last rate). A command the stepper driver
+  issues on its own, its watchdog's stop ramp, carries a stamp that is no sample's; it
+  is applied too, and counted as a missed cycle of the loop. The end-to-end latency of
+  every reply (its arrival minus its sample's stamp) is kept and logged at the end.
   A tick more than a quarter period late (``overruns``) restarts the timer's period,
   so the next sample comes a full period later rather than a catch-up tick a fraction
   of a period after it, which no reply could meet; simulated time (one period per
@@ -150,7 +149,6 @@ class PlantSim(Node):
         self._pulse_timeout_ticks = math.ceil(timeout_s * config.sample_rate_hz - 1e-9)
         self._ramp_m_s = config.stepper.max_acceleration_m_s2 * config.dt_s  # per sample
         self._silent_ticks = 0  # real time: ticks since the newest stepper command
-        self._pulse_ramping = False
         self.longest_tick_interval_ns = 0  # real time, since the start
         self.paused_ns = 0  # real time: sum of tick intervals beyond two periods, less one
         self._period_tick_interval_ns = 0  # ... in the current diagnostics period
@@ -338,7 +336,6 @@ class PlantSim(Node):
                 self.superseded_commands += self._received - self._applied_received - 1
                 self._applied_received = self._received
                 self._silent_ticks = 0
-                self._pulse_ramping = False
                 if stamp == self._stamp_ns:
                     self.applied_samples += 1
                     self.in_time_samples += 1
@@ -376,11 +373,10 @@ class PlantSim(Node):
         if limit <= 0 or self._rate_hz == 0.0 or self._silent_ticks < limit:
             return
         m_per_step = self.plant.m_per_microstep
-        if not self._pulse_ramping:
-            self._pulse_ramping = True
+        if self._silent_ticks == limit:  # the ramp's first step (a command ends it)
             self.get_logger().warning(
                 f'no stepper command for {self._silent_ticks} samples '
-                f'({self._silent_ticks * self.dt_ns * 1e-9:.3f} s of simulated time) > '
+                f'({self._silent_ticks * self.dt_ns * 1e-9:.3f} s of simulated time) >= '
                 f'safety.pulse_timeout_s: the pulse generator ramps the cart to a stop from '
                 f'{self._rate_hz * m_per_step:.3f} m/s')
         speed = max(0.0, abs(self._rate_hz) * m_per_step - self._ramp_m_s)

@@ -14,9 +14,9 @@ EXECUTABLES = {
     'stepper_driver': 'cip_ros.nodes.stepper_driver:main',
     'sim_graph': 'cip_ros.nodes.sim_graph:main',
     'recorder': 'cip_ros.nodes.recorder:main',
-    'simulate': 'cip_ros.simulate:main',
-    'experiment': 'cip_ros.experiment:main',
-    'analyze': 'cip_ros.analyze:main',
+    'simulate': 'cip_ros.tools.simulate:main',
+    'experiment': 'cip_ros.tools.experiment:main',
+    'analyze': 'cip_ros.tools.analyze:main',
     'repair': 'cip_ros.bags.repair:main',
 }
 

@@ -23,8 +23,8 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
-from cip_ros.core.safety import Health, HealthReport
 from cip_ros.topics import (
     CART_ENCODER,
     CART_JOINT,

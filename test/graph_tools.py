@@ -29,7 +29,7 @@ from std_srvs.srv import Trigger
 
 from cip_ros.conversions import msg_to_accel, msg_to_health, msg_to_stepper
 from cip_ros.core.errors import MessageError
-from cip_ros.core.safety import HealthReport
+from cip_ros.core.health import HealthReport
 from cip_ros.nodes.common import RECORDER_QOS
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cip_ros import analyze
 from cip_ros.analysis.bagdata import load_run, RunData
 from cip_ros.analysis.cdr import decode_rows, parse_message, stack_messages
 from cip_ros.analysis.report import (
@@ -30,9 +29,11 @@ from cip_ros.analysis.synthetic import (
     serialize_topic,
     write_loop_bag,
 )
+from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import BagWriter, ros_typestore
-from cip_ros.core.errors import BagError, ConfigError, MessageError
+from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.paper import TABLE_II, TABLE_III
+from cip_ros.tools import analyze
 
 JS = 'sensor_msgs/msg/JointState'
 AS = 'geometry_msgs/msg/AccelStamped'

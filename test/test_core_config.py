@@ -18,7 +18,7 @@ def test_core_does_not_import_rclpy() -> None:
     code = ('import sys, importlib, pkgutil, cip_ros.core as c\n'
             'for m in pkgutil.iter_modules(c.__path__):\n'
             '    importlib.import_module("cip_ros.core." + m.name)\n'
-            'import cip_ros.simulate\n'
+            'import cip_ros.tools.simulate\n'
             'assert "rclpy" not in sys.modules, "rclpy imported"\n'
             'print(len(list(pkgutil.iter_modules(c.__path__))))')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,

@@ -112,7 +112,7 @@ def test_smc_beats_ilqr_on_cart_error_with_ideal_sensors(stabilization: Scenario
 
 
 def test_simulate_json() -> None:
-    out = subprocess.run([sys.executable, '-m', 'cip_ros.simulate', 'stabilization',
+    out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.simulate', 'stabilization',
                           '--controller', 'smc', '--duration', '2', '--json'],
                          capture_output=True, text=True, check=True)
     rows = json.loads(out.stdout)
@@ -122,10 +122,10 @@ def test_simulate_json() -> None:
 
 
 def test_simulate_reports_bad_arguments() -> None:
-    out = subprocess.run([sys.executable, '-m', 'cip_ros.simulate', 'stabilization',
+    out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.simulate', 'stabilization',
                           '--alpha', '1.5'], capture_output=True, text=True)
     assert out.returncode == 2
     assert 'alpha = 1.5 must be < 1' in out.stderr
-    out = subprocess.run([sys.executable, '-m', 'cip_ros.simulate', 'nosuch'],
+    out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.simulate', 'nosuch'],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "scenario 'nosuch' is not defined" in out.stderr

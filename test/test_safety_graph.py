@@ -68,9 +68,10 @@ from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config, StepperConfig
+from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import StepperCommand
 from cip_ros.core.runner import run_closed_loop
-from cip_ros.core.safety import ArmState, Health, HealthReport, SAFETY_SPECS, stop_time_bound_s
+from cip_ros.core.safety import ArmState, SAFETY_SPECS, stop_time_bound_s
 from cip_ros.core.scenarios import Scenario
 from cip_ros.nodes.common import LOOP_PUBLISHER_QOS, spin_nodes
 from cip_ros.nodes.controller import ControllerNode

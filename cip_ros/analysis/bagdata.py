@@ -41,8 +41,9 @@ from cip_ros.analysis.cdr import (
     leading_stamp_ns,
     stack_messages,
 )
+from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import decode_metadata_value, METADATA_SIDECAR, MetadataValue
-from cip_ros.core.errors import BagError, MessageError
+from cip_ros.core.errors import MessageError
 from cip_ros.topics import ENCODER_COUNTS, NAMESPACE, Topic
 
 if sys.version_info >= (3, 14):  # pragma: no cover

@@ -32,8 +32,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cip_ros.analysis.bagdata import RunData
+from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import MetadataValue
-from cip_ros.core.errors import BagError, ConfigError
+from cip_ros.core.errors import ConfigError
 from cip_ros.core.metrics import compute_metrics, Metrics
 from cip_ros.core.paper import PEAK_CART_M, TABLE_II, TABLE_III
 from cip_ros.topics import (

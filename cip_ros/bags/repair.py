@@ -34,6 +34,7 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
 from mcap.stream_reader import breakup_chunk, StreamReader
 import yaml
 
+from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import (
     BagWriter,
     decode_metadata_value,
@@ -41,7 +42,6 @@ from cip_ros.bags.writer import (
     MetadataValue,
     type_hash_of,
 )
-from cip_ros.core.errors import BagError
 
 _LOG = logging.getLogger(__name__)
 

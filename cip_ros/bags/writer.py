@@ -44,7 +44,7 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from rosbags.typesys.store import Typestore
 import yaml
 
-from cip_ros.core.errors import BagError
+from cip_ros.bags.errors import BagError
 
 _LOG = logging.getLogger(__name__)
 

@@ -25,7 +25,3 @@ class DesignError(CipError, ValueError):
 
 class MessageError(CipError, ValueError):
     """An incoming sample (measurement, command) is malformed or non-finite."""
-
-
-class BagError(CipError, OSError):
-    """A bag cannot be read, written or repaired."""

@@ -28,9 +28,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from enum import IntEnum, StrEnum
+from enum import StrEnum
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
 from cip_ros.core.config import ParameterSpec, StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
@@ -397,30 +397,3 @@ class ArmingSupervisor:
         self.state, self.armed = ArmState.TRIPPED, False
         self.reason = reason
         self.trips += 1
-
-
-class Health(IntEnum):
-    """Level of a node's health report (the values of diagnostic_msgs/DiagnosticStatus)."""
-
-    OK = 0
-    WARN = 1
-    ERROR = 2
-    STALE = 3
-
-
-class HealthReport(NamedTuple):
-    """What one node reports on /diagnostics: a level, a summary and key-value pairs."""
-
-    name: str
-    level: Health
-    message: str
-    hardware_id: str
-    values: tuple[tuple[str, str], ...]
-
-    def value(self, key: str) -> str:
-        """The value reported under ``key``."""
-        for k, v in self.values:
-            if k == key:
-                return v
-        raise KeyError(f'{self.name} reports no {key!r}; it reports '
-                       f'{", ".join(k for k, _ in self.values)}')

@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Sequence
 import gc
 import logging
-import math
 import os
 import sys
 import time
@@ -322,14 +321,6 @@ def uses_sim_time(node: Node) -> bool:
 def ns_to_s(ns: int) -> float:
     """Nanoseconds to seconds."""
     return ns * 1e-9
-
-
-def percentile(values: Sequence[float], q: float) -> float:
-    """q-th percentile of a sample (NaN when empty)."""
-    if not values:
-        return math.nan
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, max(0, int(math.ceil(q / 100.0 * len(ordered))) - 1))]
 
 
 def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,

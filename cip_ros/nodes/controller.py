@@ -34,6 +34,7 @@ from cip_ros.core.config import Config
 from cip_ros.core.controllers import IntegralLqr, IntegralSlidingMode, make_controller
 from cip_ros.core.design import design_sliding_surface
 from cip_ros.core.errors import DesignError, MessageError
+from cip_ros.core.health import Health
 from cip_ros.core.records import PlantState
 from cip_ros.core.safety import (
     ArmingLimits,
@@ -41,7 +42,6 @@ from cip_ros.core.safety import (
     ArmState,
     check_sample_age,
     check_stamp_order,
-    Health,
     safety_specs,
     Watchdog,
 )

@@ -25,8 +25,9 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 
 from cip_ros import conversions as conv
-from cip_ros.core.safety import Health, HealthReport
-from cip_ros.nodes.common import percentile, STEADY_CLOCK
+from cip_ros.core.health import Health, HealthReport
+from cip_ros.core.stats import percentile
+from cip_ros.nodes.common import STEADY_CLOCK
 from cip_ros.topics import DIAGNOSTICS
 
 HARDWARE_ID = 'cip_ros'

@@ -54,15 +54,16 @@ from std_msgs.msg import Float64
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import Health
 from cip_ros.core.plant import CartPendulumPlant
-from cip_ros.core.safety import Health, safety_specs
+from cip_ros.core.safety import safety_specs
 from cip_ros.core.scenarios import get_scenario
 from cip_ros.core.sensors import Encoders
+from cip_ros.core.stats import percentile
 from cip_ros.nodes.common import (
     LOOP_PUBLISHER_QOS,
     LOOP_SUBSCRIBER_QOS,
     NodeParameters,
-    percentile,
     resettable_timer_clock,
     route_core_logging,
     spec,

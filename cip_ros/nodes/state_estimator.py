@@ -25,8 +25,9 @@ from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.estimation import make_estimator
+from cip_ros.core.health import Health
 from cip_ros.core.records import JointPositions
-from cip_ros.core.safety import check_sample_age, check_stamp_order, Health, safety_specs
+from cip_ros.core.safety import check_sample_age, check_stamp_order, safety_specs
 from cip_ros.nodes.common import (
     LOOP_PUBLISHER_QOS,
     LOOP_SUBSCRIBER_QOS,

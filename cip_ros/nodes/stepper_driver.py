@@ -37,11 +37,11 @@ from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.disturbance import DisturbanceProfile
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import Health
 from cip_ros.core.records import StepperCommand
 from cip_ros.core.safety import (
     check_sample_age,
     check_stamp_order,
-    Health,
     next_stepper_velocity,
     RailGuard,
     safety_specs,

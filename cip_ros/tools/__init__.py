@@ -1,0 +1,1 @@
+"""Command-line programs: simulate, analyze, experiment (and the sweep tools)."""

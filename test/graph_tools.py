@@ -36,6 +36,17 @@ ROOT = Path(__file__).resolve().parents[1]
 _next_domain = [10 + os.getpid() % 50]
 
 
+RETRIES: dict[str, list[str]] = {}
+"""Start-ups tried again, by the test that needed them: reported by conftest.py."""
+
+
+def note_retry(reason: str) -> None:
+    """Record that the running test starts its graph once more, and why."""
+    test = os.environ.get('PYTEST_CURRENT_TEST', 'outside a test').rsplit(' ', 1)[0]
+    RETRIES.setdefault(test, []).append(reason)
+    print(f'\n{test}: {reason}; starting once more', file=sys.stderr)
+
+
 @contextlib.contextmanager
 def ros_context(domain_id: int) -> Iterator[Context]:
     """An rclpy context of its own on ``domain_id``."""

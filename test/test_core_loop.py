@@ -9,12 +9,11 @@ import sys
 
 import numpy as np
 import pytest
+import reference_loop as ref
 
-from cip_ros.core.config import Config, EncoderConfig, EstimatorConfig, PhysicalParameters
+from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError
-from cip_ros.core.estimation import design_kalman, DifferenceEstimator, KalmanEstimator
 from cip_ros.core.metrics import compute_metrics, settling_time
-from cip_ros.core.records import JointPositions
 from cip_ros.core.runner import run_closed_loop, with_controller
 from cip_ros.core.scenarios import Scenario
 
@@ -31,13 +30,22 @@ def test_metrics_on_closed_form_integrals() -> None:
     assert w.iae_x == pytest.approx(1.0, rel=1e-6)
 
 
-def test_settling_time_of_an_exponential() -> None:
-    t = np.arange(0.0, 10.0, 0.001)
+def test_settling_time_is_exact_to_the_sample() -> None:
+    t = np.arange(10000) * 0.001
     e = 0.1 * np.exp(-t)
-    # |e| <= 0.005 from t = ln(20) on.
-    assert settling_time(t, e, 0.005) == pytest.approx(math.log(20.0), abs=0.0011)
+    # |e| <= 0.005 from t = ln(20) = 2.99573 s on: the first sample inside is t[2996].
+    last_outside = int(np.flatnonzero(np.abs(e) > 0.005)[-1])
+    assert last_outside == 2995 and t[2995] < math.log(20.0) <= t[2996]
+    assert settling_time(t, e, 0.005) == t[2996]
+    # A single late excursion moves it to the sample after that excursion.
+    e2 = e.copy()
+    e2[7000] = -0.0051
+    assert settling_time(t, e2, 0.005) == t[7001]
+    # From a later start the time counts from t[0] of the window.
+    assert settling_time(t[1000:], e[1000:], 0.005) == t[2996] - t[1000]
     assert settling_time(t, np.ones_like(t), 0.5) == math.inf
     assert settling_time(t, np.zeros_like(t), 0.5) == 0.0
+    assert settling_time(t, np.r_[np.zeros(9999), 1.0], 0.5) == math.inf
 
 
 def test_metrics_reject_bad_signals() -> None:
@@ -50,56 +58,32 @@ def test_metrics_reject_bad_signals() -> None:
         compute_metrics(t, np.zeros(5), np.zeros(5), np.zeros(5), start_s=10.0)
 
 
-def test_kalman_gain_relations() -> None:
-    d = design_kalman(PhysicalParameters(), EstimatorConfig(), EncoderConfig(), 0.001)
-    # Predictor gain of dlqe is A times the filter gain.
-    np.testing.assert_allclose(d.predictor_gain, d.a_d @ d.filter_gain, rtol=1e-9, atol=1e-12)
-    # The current-estimate error dynamics (I - M C) A are stable.
-    eig = np.linalg.eigvals((np.eye(4) - d.filter_gain @ d.c) @ d.a_d)
-    assert np.max(np.abs(eig)) < 1.0
-
-
-def _true_trajectory(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Linearised pendulum driven by a known acceleration, exactly discretised."""
-    d = design_kalman(PhysicalParameters(), EstimatorConfig(), EncoderConfig(), dt)
-    u = 0.5 * np.sin(np.arange(n) * dt * 3.0)
-    x = np.zeros((n, 4))
-    x[0] = (0.02, 0.1, 0.01, -0.05)
-    for k in range(1, n):
-        x[k] = d.a_d @ x[k - 1] + d.b_d[:, 0] * u[k - 1]
-    return x, u
-
-
-def test_kalman_converges_on_a_noiseless_run() -> None:
-    dt = 0.001
-    x, u = _true_trajectory(3000, dt)
-    est = KalmanEstimator(PhysicalParameters(), EstimatorConfig(), EncoderConfig(), dt)
-    out = np.array([est.update(JointPositions(x[k, 0], x[k, 2]), u[k - 1] if k else 0.0)
-                    for k in range(len(x))])
-    # Starts with zero velocity estimates, ends on the true state.
-    assert abs(out[0, 1] - x[0, 1]) > 0.05
-    np.testing.assert_allclose(out[-500:], x[-500:], atol=1e-6)
-
-
-def test_difference_estimator_on_a_ramp() -> None:
-    est = DifferenceEstimator(EstimatorConfig(difference_cutoff_hz=30.0), 0.001)
-    for k in range(1000):
-        s = est.update(JointPositions(0.2 * k * 0.001, -0.3 * k * 0.001), 0.0)
-    assert s.cart_velocity_m_s == pytest.approx(0.2, rel=1e-9)
-    assert s.pendulum_rate_rad_s == pytest.approx(-0.3, rel=1e-9)
-
-
 @pytest.mark.parametrize('controller', ['ilqr', 'smc'])
 @pytest.mark.parametrize('sensors', ['ideal', 'encoders'])
 def test_both_controllers_balance_from_the_papers_initial_state(
         controller: str, sensors: str, stabilization: Scenario) -> None:
+    """Balanced after 30 s, with the indices of an independent implementation.
+
+    The reference is test/reference_loop.py (scipy's Riccati solvers, its own integrator and
+    Kalman filter). With ideal sensors the two agree to ~1e-12 over the whole run. With
+    quantised encoders the loop is chaotic: a difference of 1e-12 rad grows through the
+    encoders' rounding to 1e-6 within about 3.5 s and the limit cycle's phase then differs
+    (a change of theta_0 by 1e-12 rad moves the 50 s IAE_x by up to 10 %). So the
+    encoder runs are pinned over the first 3 s, where the transient is deterministic, and
+    the whole run only needs to balance.
+    """
     cfg = with_controller(Config(), controller)
     run = run_closed_loop(cfg, stabilization, sensors=sensors, duration_s=30.0)
     assert run.fell_at_s is None
     last = run.true_state[-2000:]
     assert np.max(np.abs(last[:, 2])) < 0.01
     assert np.max(np.abs(last[:, 0])) < 0.06
-    assert run.metrics().iae_x < 3.0
+    window = 30.0 if sensors == 'ideal' else 3.0
+    reference = ref.run(controller, window, sensors=sensors)
+    got = run.metrics(0.0, window)
+    for name, value in reference.indices().items():
+        assert getattr(got, name) == pytest.approx(value, rel=1e-9 if sensors == 'ideal'
+                                                   else 1e-6), name
 
 
 def test_smc_beats_ilqr_on_cart_error_with_ideal_sensors(stabilization: Scenario) -> None:
@@ -113,12 +97,15 @@ def test_smc_beats_ilqr_on_cart_error_with_ideal_sensors(stabilization: Scenario
 
 def test_simulate_json() -> None:
     out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.simulate', 'stabilization',
-                          '--controller', 'smc', '--duration', '2', '--json'],
-                         capture_output=True, text=True, check=True)
-    rows = json.loads(out.stdout)
-    assert rows[0]['controller'] == 'smc'
-    assert {'iae_x', 'iae_theta', 'iac'} <= rows[0].keys()
-    assert rows[0]['paper']['iae_x'] == 0.6233
+                          '--controller', 'both', '--sensors', 'ideal', '--duration', '2',
+                          '--json'], capture_output=True, text=True, check=True)
+    rows = {row['controller']: row for row in json.loads(out.stdout)}
+    assert set(rows) == {'ilqr', 'smc'}
+    for controller, row in rows.items():
+        assert row['duration_s'] == 2.0 and row['fell_at_s'] is None
+        # Against the independent implementation (ideal sensors agree to ~1e-12).
+        for name, value in ref.run(controller, 2.0).indices().items():
+            assert row[name] == pytest.approx(value, rel=1e-9), (controller, name)
 
 
 def test_simulate_reports_bad_arguments() -> None:

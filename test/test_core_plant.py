@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import dataclasses
 import math
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 
 from cip_ros.core.config import EncoderConfig, PhysicalParameters, StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
@@ -71,6 +73,58 @@ def test_cart_moves_by_the_steps_issued_and_kicks_the_pendulum() -> None:
                                                   rel=1e-4)
     with pytest.raises(MessageError, match='not finite'):
         plant.advance(math.inf, 0)
+
+
+def _imposed_cart_reference(p: PhysicalParameters, theta0: float, rate0: float,
+                            velocities: list[float], dt: float,
+                            ramp_s: float = 1e-7) -> np.ndarray:
+    """(theta, theta_dot) at each sample boundary, from scipy's solve_ivp of the full model.
+
+    J theta'' = m_p g L sin(theta) - m_p L a(t) cos(theta) - k_d theta', with the cart's
+    motion imposed: its velocity changes to ``velocities[k]`` at the start of sample k by
+    a constant acceleration over ``ramp_s`` (the limit of a short ramp is the stepper's
+    velocity step), then it coasts at that velocity for the rest of the sample.
+    """
+    j = p.inertia_kg_m2 + p.pendulum_mass_kg * p.half_length_m**2
+    mgl, ml, kd = (p.pendulum_mass_kg * p.gravity_m_s2 * p.half_length_m,
+                   p.pendulum_mass_kg * p.half_length_m, p.damping_n_m_s)
+
+    def rhs(accel: float) -> Callable[[float, list[float]], list[float]]:
+        return lambda t, y: [y[1], (mgl * math.sin(y[0]) - ml * accel * math.cos(y[0])
+                                    - kd * y[1]) / j]
+
+    y, v, out = [theta0, rate0], 0.0, []
+    for k, target in enumerate(velocities):
+        t0 = k * dt
+        for a, lo, hi in (((target - v) / ramp_s, t0, t0 + ramp_s), (0.0, t0 + ramp_s, t0 + dt)):
+            y = solve_ivp(rhs(a), (lo, hi), y, method='DOP853', rtol=1e-12,
+                          atol=1e-14).y[:, -1].tolist()
+        v = target
+        out.append(y)
+    return np.array(out)
+
+
+@pytest.mark.parametrize('theta0', [0.3, 0.55, 0.8])
+def test_stepper_driven_plant_away_from_upright_matches_the_full_model(theta0: float) -> None:
+    """The cart-to-pendulum kick scales with cos(theta).
+
+    Checked where cos(theta) is far from 1, through changes of the step rate of both signs.
+    """
+    p, sc = PhysicalParameters(), StepperConfig()
+    velocities = [0.2, 0.2, 0.5, -0.1, -0.4, 0.0, 0.3, 0.3, -0.05, 0.0] * 3
+    plant = CartPendulumPlant(p, sc, DT, PlantState(0.01, 0.0, theta0, -0.4))
+    got, total, exact = [], 0, 0.0
+    for v in velocities:
+        exact += v * sc.microsteps_per_m * DT
+        total = round(exact)
+        plant.advance(v * sc.microsteps_per_m, total)
+        got.append((plant.state.pendulum_angle_rad, plant.state.pendulum_rate_rad_s))
+        assert plant.state.cart_position_m == pytest.approx(0.01 + total / sc.microsteps_per_m,
+                                                            abs=1e-15)
+        assert plant.state.cart_velocity_m_s == pytest.approx(v, abs=1e-15)
+    expected = _imposed_cart_reference(p, theta0, -0.4, velocities, DT)
+    # The ramp of 1e-7 s stands in for the impulse; it moves theta_dot by O(1e-7).
+    np.testing.assert_allclose(np.array(got), expected, rtol=0.0, atol=2e-7)
 
 
 def test_plant_rejects_bad_setup() -> None:
@@ -140,3 +194,33 @@ def test_matched_disturbance_is_added_before_the_limits() -> None:
     drv = StepperDriver(StepperConfig(), DT)
     out = drv.command(1.0, 0.08)
     assert out.applied_acceleration_m_s2 == pytest.approx(1.08)
+
+
+@pytest.mark.parametrize(('command', 'disturbance', 'applied', 'limited'), [
+    (19.95, 0.08, 20.0, True),      # the sum is clipped, not the command alone
+    (-19.95, -0.08, -20.0, True),
+    (25.0, -0.08, 20.0, True),      # clip-then-add would apply 19.92
+    (-25.0, 0.08, -20.0, True),
+    (19.95, 0.05, 20.0, False),     # exactly at the limit: nothing clipped
+    (20.03, -0.08, 19.95, False),   # over the limit alone, within it with d_m
+])
+def test_disturbance_and_the_acceleration_limit(command: float, disturbance: float,
+                                                applied: float, limited: bool) -> None:
+    drv = StepperDriver(StepperConfig(), DT)
+    out = drv.command(command, disturbance)
+    assert out.applied_acceleration_m_s2 == pytest.approx(applied, abs=1e-9)
+    assert out.acceleration_limited is limited
+    assert not out.rate_limited
+
+
+def test_disturbance_at_the_velocity_limit() -> None:
+    cfg = StepperConfig(max_velocity_m_s=0.5)
+    drv = StepperDriver(cfg, DT)
+    for _ in range(25):
+        drv.command(20.0)
+    assert drv.velocity_m_s == pytest.approx(0.5)
+    out = drv.command(-0.5, 0.6)   # the sum (+0.1) would push past v_max: held at v_max
+    assert out.rate_limited and out.applied_acceleration_m_s2 == pytest.approx(0.0, abs=1e-9)
+    out = drv.command(0.5, -0.6)   # the sum (-0.1) brakes: followed
+    assert not out.rate_limited
+    assert out.applied_acceleration_m_s2 == pytest.approx(-0.1, abs=1e-9)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 import subprocess
 import sys
@@ -9,6 +10,7 @@ import sys
 from graph_tools import fresh_domain_id, ros_env
 import pytest
 from rclpy.parameter import Parameter
+import reference_loop as ref
 
 from cip_ros.analysis.bagdata import load_run
 from cip_ros.nodes.common import spin_nodes
@@ -54,6 +56,17 @@ def test_experiment_command_writes_the_report(tmp_path: Path) -> None:
     report = (out / 'report.md').read_text()
     assert 'Table II' in report and '| ilqr |' in report and '| smc_alpha0.7 |' in report
     assert '1.6714' in report and '0.6233' in report  # the paper's values beside
+    # The computed indices against the independent implementation: the graph (encoders
+    # and the Kalman filter) over 2 s, where quantisation has not yet made the runs
+    # diverge, and the offline ideal-sensor column.
+    results = json.loads((out / 'results.json').read_text())
+    for label, controller in (('ilqr', 'ilqr'), ('smc_alpha0.7', 'smc')):
+        graph = ref.run(controller, 2.0, sensors='encoders').indices()
+        ideal = ref.run(controller, 2.0, sensors='ideal').indices()
+        for name in ('iae_x', 'iae_theta', 'iac'):
+            assert results[label]['graph']['metrics'][name] == pytest.approx(
+                graph[name], rel=1e-6), (label, name)
+            assert results[label]['ideal'][name] == pytest.approx(ideal[name], rel=1e-9)
     for name in ('cart_position', 'pendulum_angle', 'control_input'):
         assert (out / 'figures' / 'table2' / f'{name}.png').stat().st_size > 10_000
     for label in ('ilqr', 'smc_alpha0.7'):

@@ -14,6 +14,7 @@ import shutil
 import subprocess
 import sys
 import time
+from typing import Any
 
 from graph_tools import (
     fastdds_transports,
@@ -68,10 +69,11 @@ def ros2_run(install: Path, executable: str, args: list[str], domain_id: int,
                             stdout=handle, stderr=subprocess.STDOUT)
 
 
-def test_ros2_run_controller_with_alpha(colcon_install: Path, tmp_path: Path) -> None:
+def _controller_parameters(install: Path, args: list[str], log: Path,
+                           names: list[str]) -> list[Any]:
+    """Start the installed controller as ``ros2 run`` does and read parameters back."""
     domain = fresh_domain_id()
-    proc = ros2_run(colcon_install, 'controller', ['--ros-args', '-p', 'alpha:=0.7'], domain,
-                    tmp_path / 'controller.log')
+    proc = ros2_run(install, 'controller', args, domain, log)
     try:
         with ros_context(domain) as context:
             node = rclpy.create_node('checker', context=context)
@@ -79,12 +81,21 @@ def test_ros2_run_controller_with_alpha(colcon_install: Path, tmp_path: Path) ->
             executor.add_node(node)
             client = AsyncParameterClient(node, '/cip/controller')
             assert client.wait_for_services(timeout_sec=30.0), 'controller never came up'
-            future = client.get_parameters(['alpha', 'controller_type', 'gains.k', 'gains.c'])
+            future = client.get_parameters(names)
             executor.spin_until_future_complete(future, timeout_sec=10.0)
-            values = [v for v in future.result().values]
+            values = list(future.result().values)
             node.destroy_node()
     finally:
         stop_all([proc])
+    assert proc.returncode == 0, log.read_text()
+    return values
+
+
+def test_ros2_run_controller_with_alpha(colcon_install: Path, tmp_path: Path) -> None:
+    """The design card's command, then a file that says otherwise and an override that wins."""
+    values = _controller_parameters(colcon_install, ['--ros-args', '-p', 'alpha:=0.7'],
+                                    tmp_path / 'card.log',
+                                    ['alpha', 'controller_type', 'gains.k', 'gains.c'])
     alpha, kind, k, c = (values[0].double_value, values[1].string_value,
                          list(values[2].double_array_value), list(values[3].double_array_value))
     assert alpha == 0.7
@@ -92,7 +103,15 @@ def test_ros2_run_controller_with_alpha(colcon_install: Path, tmp_path: Path) ->
     surface = design_sliding_surface(Config().model, Config().controller)
     np.testing.assert_allclose(k, surface.lqr.k, rtol=1e-12)
     np.testing.assert_allclose(c, surface.c, rtol=1e-12)
-    assert proc.returncode == 0, (tmp_path / 'controller.log').read_text()
+    params = tmp_path / 'rig.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    alpha: 0.5\n    k_sw: 2.5\n'
+                      '    controller_type: ilqr\n')
+    values = _controller_parameters(
+        colcon_install, ['--ros-args', '--params-file', str(params), '-p', 'alpha:=0.3'],
+        tmp_path / 'override.log', ['alpha', 'k_sw', 'controller_type'])
+    assert values[0].double_value == 0.3       # the override wins over the file
+    assert values[1].double_value == 2.5       # the file's other values are kept
+    assert values[2].string_value == 'ilqr'
 
 
 def test_an_installed_node_runs_localhost_discovery_over_loopback_udp(

@@ -42,6 +42,7 @@ from graph_tools import (
     fastdds_transports,
     FaultProbe,
     LOCAL_DISCOVERY,
+    note_retry,
     private_domain_id,
     Probe,
     ros_context,
@@ -549,8 +550,7 @@ def running_graph(tmp: Path, separate: tuple[str, ...], *,
         except PreconditionError as err:
             if yielded or attempt == 2:
                 raise
-            print(f'\nthe graph did not start ({str(err).splitlines()[0]}), once more',
-                  file=sys.stderr)
+            note_retry(f'the graph did not start ({str(err).splitlines()[0]})')
 
 
 @contextlib.contextmanager
@@ -619,10 +619,11 @@ def _balanced(probe: FaultProbe, seconds: float) -> bool:
 
 
 class PreconditionError(AssertionError):
-    """The graph did not reach the state a fault test starts from.
+    """The graph did not start: the plant never ran, or the controller never armed.
 
-    Not the behaviour under test: two shared cores sometimes stall a process for tens
-    of ms, and the stepper's watchdog then rightly stops the cart mid-transient.
+    Start-up on two shared cores is not the behaviour under test, so ``running_graph``
+    starts such a graph once more, and the retry is counted and reported at the end of
+    the run (test/conftest.py). A graph that starts but cannot balance is a failure.
     """
 
 
@@ -631,21 +632,12 @@ def _require(ok: bool, what: str) -> None:
         raise PreconditionError(what)
 
 
-def _with_retry(run: Callable[[Path], Session], tmp: Path) -> Session:
-    """Run a session; once more with fresh processes if its precondition failed."""
-    try:
-        return run(tmp / 'first')
-    except PreconditionError as err:
-        print(f'\nprecondition not met, once more: {err}', file=sys.stderr)
-        return run(tmp / 'second')
-
-
 def _wait_balanced(probe: FaultProbe, executor: EventsExecutor) -> None:
     started = probe.truth[0][0]
     ok = spin_until(executor, lambda: probe.truth[-1][0] - started > 2.0e9
                     and _balanced(probe, 0.5), 15.0)
-    _require(ok, f'did not balance before the fault; theta = {probe.truth[-1][3]:.3f} rad; '
-                 f'{_trace(probe)}')
+    assert ok, (f'did not balance before the fault; theta = {probe.truth[-1][3]:.3f} rad; '
+                f'{_trace(probe)}')
 
 
 def _trace(probe: FaultProbe) -> str:
@@ -662,7 +654,7 @@ def _trace(probe: FaultProbe) -> str:
 @pytest.fixture(scope='module')
 def faults_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     """Balance; feed bad messages; reject three parameter changes; kill the controller."""
-    return _with_retry(_faults, tmp_path_factory.mktemp('faults'))
+    return _faults(tmp_path_factory.mktemp('faults'))
 
 
 def _faults(tmp: Path) -> Session:
@@ -908,7 +900,7 @@ def _kill_when_fast(probe: FaultProbe, executor: EventsExecutor,
                     process: subprocess.Popen[bytes], events: dict[str, Any]) -> None:
     """SIGKILL ``process`` once the cart moves at 0.2 m/s (the initial transient)."""
     fast = spin_until(executor, lambda: abs(probe.truth[-1][2]) > 0.2, 5.0)
-    _require(fast, 'the cart never moved at 0.2 m/s')
+    assert fast, f'the cart never moved at 0.2 m/s; {_trace(probe)}'
     events['speed_at_kill'] = probe.truth[-1][2]
     events['kill_ns'] = time.time_ns()
     process.send_signal(signal.SIGKILL)
@@ -917,7 +909,7 @@ def _kill_when_fast(probe: FaultProbe, executor: EventsExecutor,
 @pytest.fixture(scope='module')
 def estimator_kill_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     """Kill the estimator while the cart moves fast in the initial transient."""
-    return _with_retry(_estimator_kill, tmp_path_factory.mktemp('estimator_kill'))
+    return _estimator_kill(tmp_path_factory.mktemp('estimator_kill'))
 
 
 def _estimator_kill(tmp: Path) -> Session:
@@ -959,7 +951,7 @@ PULSE_STOP_BOUND_S = stop_time_bound_s(
 @pytest.fixture(scope='module')
 def stepper_kill_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     """Kill the stepper driver while the cart moves fast in the initial transient."""
-    return _with_retry(_stepper_kill, tmp_path_factory.mktemp('stepper_kill'))
+    return _stepper_kill(tmp_path_factory.mktemp('stepper_kill'))
 
 
 def _stepper_kill(tmp: Path) -> Session:
@@ -993,14 +985,14 @@ def _quiet(probe: FaultProbe) -> bool:
 @pytest.fixture(scope='module')
 def arming_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     """Disarm, re-arm from a safe state, then push the pendulum past the fall threshold."""
-    return _with_retry(_arming, tmp_path_factory.mktemp('arming'))
+    return _arming(tmp_path_factory.mktemp('arming'))
 
 
 def _arming(tmp: Path) -> Session:
     events: dict[str, Any] = {}
     with running_graph(tmp, ('controller',)) as (probe, executor, procs, logs):
         _wait_balanced(probe, executor)
-        _require(spin_until(executor, lambda: _quiet(probe), 10.0), _trace(probe))
+        assert spin_until(executor, lambda: _quiet(probe), 10.0), _trace(probe)
         events['disarm_ns'] = time.time_ns()
         events['disarm'] = call(executor, probe.disarm_client.call_async(Trigger.Request()))
         # Re-arm as soon as the cart stands and the estimate has settled (a few tries);

@@ -1,0 +1,109 @@
+"""The estimators against an independent design and closed-form responses.
+
+The reference Kalman filter (test/reference_loop.py) is built from the documented noise
+model with scipy's ``expm`` and ``solve_discrete_are``, not with python-control; every
+``update()`` is checked against the current-estimate recursion written out here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import reference_loop as ref
+
+from cip_ros.core.config import EncoderConfig, EstimatorConfig, PhysicalParameters
+from cip_ros.core.estimation import design_kalman, DifferenceEstimator, KalmanEstimator
+from cip_ros.core.records import JointPositions
+
+CASES = [
+    # (physical parameters, estimator tuning, encoders, dt)
+    (PhysicalParameters(), EstimatorConfig(), EncoderConfig(), 0.001),
+    (PhysicalParameters(pendulum_mass_kg=0.25, half_length_m=0.3, inertia_kg_m2=0.004,
+                        damping_n_m_s=0.01),
+     EstimatorConfig(cart_accel_noise_m_s2=0.5, pendulum_accel_noise_rad_s2=0.02),
+     EncoderConfig(cart_counts_per_m=20000.0, pendulum_counts_per_rev=4096.0), 0.002),
+    (PhysicalParameters(), EstimatorConfig(cart_accel_noise_m_s2=0.002,
+                                           pendulum_accel_noise_rad_s2=2.0),
+     EncoderConfig(), 0.0005),
+]
+
+
+def _reference(p: PhysicalParameters, e: EstimatorConfig, enc: EncoderConfig,
+               dt: float) -> ref.KalmanReference:
+    rig = ref.Rig(p.gravity_m_s2, p.pendulum_mass_kg, p.half_length_m, p.inertia_kg_m2,
+                  p.damping_n_m_s)
+    return ref.kalman(rig, dt, e.cart_accel_noise_m_s2, e.pendulum_accel_noise_rad_s2,
+                      enc.cart_counts_per_m, enc.pendulum_counts_per_rev)
+
+
+@pytest.mark.parametrize('case', range(len(CASES)))
+def test_kalman_design_equals_an_independent_design(case: int) -> None:
+    p, e, enc, dt = CASES[case]
+    design = design_kalman(p, e, enc, dt)
+    expected = _reference(p, e, enc, dt)
+    np.testing.assert_allclose(design.a_d, expected.a_d, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(design.b_d[:, 0], expected.b_d, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(design.prior_covariance, expected.prior_covariance, rtol=1e-7,
+                               atol=1e-22)
+    np.testing.assert_allclose(design.filter_gain, expected.gain, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize('case', range(len(CASES)))
+def test_each_update_is_one_predict_correct_step(case: int) -> None:
+    p, e, enc, dt = CASES[case]
+    reference = _reference(p, e, enc, dt)
+    est = KalmanEstimator(p, e, enc, dt)
+    rng = np.random.default_rng(case)
+    c = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    y0 = rng.uniform(-0.2, 0.2, 2)
+    first = est.update(JointPositions(*y0), 123.0)  # the input is not used at the first
+    np.testing.assert_array_equal(first, (y0[0], 0.0, y0[1], 0.0))
+    x = np.array(first, dtype=float)
+    for _ in range(200):
+        y = x[[0, 2]] + rng.normal(0.0, 1e-3, 2)
+        u = float(rng.uniform(-20.0, 20.0))
+        got = np.array(est.update(JointPositions(*y), u))
+        predicted = reference.a_d @ x + reference.b_d * u
+        expected = predicted + reference.gain @ (y - c @ predicted)
+        np.testing.assert_allclose(got, expected, rtol=1e-7, atol=1e-10)
+        x = got
+
+
+def test_reset_forgets_the_state() -> None:
+    est = KalmanEstimator(PhysicalParameters(), EstimatorConfig(), EncoderConfig(), 0.001)
+    est.update(JointPositions(0.1, 0.05), 0.0)
+    est.update(JointPositions(0.2, 0.06), 5.0)
+    est.reset()
+    assert tuple(est.update(JointPositions(-0.3, 0.01), 7.0)) == (-0.3, 0.0, 0.01, 0.0)
+
+
+@pytest.mark.parametrize('cutoff_hz', [5.0, 30.0, 100.0])
+def test_difference_estimator_velocity_step_is_a_first_order_lag(cutoff_hz: float) -> None:
+    """A position ramp from rest gives the sampled first-order lag of a velocity step.
+
+    v_n = s (1 - exp(-2 pi f_c n dt)), n samples after the ramp starts.
+    """
+    dt, slope, start = 0.001, 0.2, 50
+    est = DifferenceEstimator(EstimatorConfig(difference_cutoff_hz=cutoff_hz), dt)
+    velocities, rates = [], []
+    for k in range(1000):
+        x = slope * max(0, k - start) * dt
+        s = est.update(JointPositions(x, -x), 0.0)
+        velocities.append(s.cart_velocity_m_s)
+        rates.append(s.pendulum_rate_rad_s)
+    n = np.arange(1000) - start
+    expected = np.where(n > 0, slope * (1.0 - np.exp(-2 * math.pi * cutoff_hz * n * dt)), 0.0)
+    np.testing.assert_allclose(velocities, expected, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(rates, -expected, rtol=1e-9, atol=1e-15)
+
+
+def test_difference_estimator_passes_positions_and_integrates_a_step_to_its_height() -> None:
+    dt, height = 0.001, 0.01
+    est = DifferenceEstimator(EstimatorConfig(difference_cutoff_hz=10.0), dt)
+    out = [est.update(JointPositions(height if k >= 10 else 0.0, 0.0), 0.0)
+           for k in range(3000)]
+    assert [s.cart_position_m for s in out[8:12]] == [0.0, 0.0, height, height]
+    # The velocity estimate of a position step integrates to the step (unit DC gain).
+    assert sum(s.cart_velocity_m_s for s in out) * dt == pytest.approx(height, rel=1e-9)

@@ -224,3 +224,14 @@ def test_disturbance_at_the_velocity_limit() -> None:
     out = drv.command(0.5, -0.6)   # the sum (-0.1) brakes: followed
     assert not out.rate_limited
     assert out.applied_acceleration_m_s2 == pytest.approx(-0.1, abs=1e-9)
+
+
+def test_a_push_changes_the_rate_at_once_and_rejects_non_finite_values() -> None:
+    plant = CartPendulumPlant(PhysicalParameters(), StepperConfig(), DT,
+                              PlantState(0.0, 0.0, 0.1, 0.2))
+    plant.push(1.5)
+    assert plant.state.pendulum_angle_rad == 0.1
+    assert plant.state.pendulum_rate_rad_s == pytest.approx(1.7, abs=1e-15)
+    with pytest.raises(MessageError, match='not finite'):
+        plant.push(math.nan)
+    assert plant.state.pendulum_rate_rad_s == pytest.approx(1.7, abs=1e-15)

@@ -83,6 +83,13 @@ class CartPendulumPlant:
         return PlantState(self._home_m + self.total_microsteps * self.m_per_microstep,
                           self._stepper_velocity_m_s, *self._theta)
 
+    def push(self, rate_change_rad_s: float) -> None:
+        """A push on the pendulum: ``rate_change_rad_s`` added to theta_dot now (rad/s)."""
+        if not math.isfinite(rate_change_rad_s):
+            raise MessageError(f'push {rate_change_rad_s!r} rad/s is not finite')
+        theta, rate = self._theta
+        self._theta = (theta, rate + rate_change_rad_s)
+
     def advance(self, step_rate_hz: float, total_microsteps: int) -> None:
         """Move one sample with the stepper at ``step_rate_hz`` ending at ``total_microsteps``."""
         if not math.isfinite(step_rate_hz):

@@ -9,6 +9,17 @@ from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import StepperCommand
 
 
+def ramp_to_stop(velocity_m_s: float, step_m_s: float) -> float:
+    """One sample of braking: ``velocity_m_s`` moved towards 0 by ``step_m_s`` (m/s).
+
+    The one stop ramp of the package: the stepper driver's watchdog and rail brake, and
+    a pulse generator whose commands stopped, all brake by a_max dt per sample with it.
+    """
+    if abs(velocity_m_s) <= step_m_s:
+        return 0.0
+    return velocity_m_s - math.copysign(step_m_s, velocity_m_s)
+
+
 class StepperDriver:
     """Integrates the commanded acceleration into a step rate within the motor's limits.
 
@@ -60,7 +71,5 @@ class StepperDriver:
 
     def stop(self) -> StepperCommand:
         """Ramp towards standstill at the acceleration limit for one sample."""
-        dv = self.config.max_acceleration_m_s2 * self.dt_s
-        v = self.velocity_m_s
-        velocity = 0.0 if abs(v) <= dv else v - math.copysign(dv, v)
-        return self._issue(velocity, False, False)
+        return self._issue(ramp_to_stop(self.velocity_m_s, self._a_max * self.dt_s), False,
+                           False)

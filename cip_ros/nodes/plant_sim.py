@@ -105,15 +105,6 @@ MISSED_WARN_FRACTION = 0.05
 a period's samples got no command in time; below it the count is only reported."""
 
 
-class PushablePlant(CartPendulumPlant):
-    """The core plant plus a push on the pendulum (simulation only)."""
-
-    def push(self, rate_change_rad_s: float) -> None:
-        """Add ``rate_change_rad_s`` to theta_dot before the next sample."""
-        theta, rate = self._theta
-        self._theta = (theta, rate + rate_change_rad_s)
-
-
 class PlantSim(Node):
     """The plant simulation node (stands in for the rig's encoders and stepper)."""
 
@@ -131,7 +122,7 @@ class PlantSim(Node):
         self.dt_ns = int(round(1e9 / config.sample_rate_hz))
         self.samples = (-1 if duration < 0 else
                         int(round(duration * config.sample_rate_hz)) + 1)
-        self.plant = PushablePlant(config.plant, config.stepper, config.dt_s,
+        self.plant = CartPendulumPlant(config.plant, config.stepper, config.dt_s,
                                    scenario.initial_state)
         self.encoders = Encoders(config.encoder)
         self.finished: Future[bool] = Future()

@@ -29,9 +29,10 @@ import time
 
 from rclpy.node import Node
 
-from cip_ros.nodes.common import spin_nodes
+from cip_ros.nodes.spin import spin_nodes
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+from cip_ros.graph.description import GraphArguments
+from cip_ros.nodes.sim_graph import compose, plant_finished
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
@@ -48,7 +49,7 @@ def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     marks: dict[str, float] = {}
     created: list[Node] = []
-    factories = graph_factories(created=created)
+    factories = compose(GraphArguments(), created=created)
     make_plant = factories[0]
 
     def plant() -> Node:
@@ -67,7 +68,7 @@ def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
 
     factories[0] = plant
     code = spin_nodes(factories, ['--ros-args', '--params-file', PARAMS,
-                                  '-p', f'mode:={mode}', '-p', f'duration_s:={seconds}'],
+                                  '-p', f'mode:={mode}', '-p', f'sim.duration_s:={seconds}'],
                       until=plant_finished)
     assert code == 0
     node = created[0]
@@ -101,7 +102,7 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
                               stderr=subprocess.STDOUT) for exe in LOOP]
     plant_log = logdir / 'plant_sim.log'
     plant = subprocess.Popen([str(bindir / 'plant_sim'), *common, '-p', 'mode:=realtime',
-                              '-p', f'duration_s:={seconds}'], env=env,
+                              '-p', f'sim.duration_s:={seconds}'], env=env,
                              stdout=plant_log.open('wb'), stderr=subprocess.STDOUT)
     pids = [p.pid for p in (*procs, plant)]
     # Measure CPU over the middle of the run (after start-up and discovery).

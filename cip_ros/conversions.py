@@ -14,12 +14,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 import math
+import struct
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
 from cip_ros.core.errors import MessageError
@@ -30,16 +32,38 @@ from cip_ros.topics import (
     CART_JOINT,
     PENDULUM_ENCODER,
     PENDULUM_JOINT,
+    RAIL_FRAME,
     STEPPER_JOINT,
 )
 
 JOINTS = [CART_JOINT, PENDULUM_JOINT]
+_STAMP_LE = struct.Struct('<iI')
+_STAMP_BE = struct.Struct('>iI')
+_DOUBLE_LE = struct.Struct('<d')
+_DOUBLE_BE = struct.Struct('>d')
 ENCODERS = [CART_ENCODER, PENDULUM_ENCODER]
 
 
 def stamp_to_ns(stamp: Time) -> int:
     """builtin_interfaces/Time to integer nanoseconds."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def stamp_of_cdr(data: bytes) -> int:
+    """``header.stamp`` (ns) of a serialised stamped message, without deserialising it.
+
+    CDR starts with a 4-byte encapsulation header (byte 1 is 1 for little endian), then
+    the header's stamp: int32 sec, uint32 nanosec.
+    """
+    sec, nanosec = _STAMP_LE.unpack_from(data, 4) if data[1] == 1 else \
+        _STAMP_BE.unpack_from(data, 4)
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+def joint_state_from_cdr(data: bytes) -> JointState:
+    """A serialised JointState (as a raw subscription hands it) as a message."""
+    message: JointState = deserialize_message(data, JointState)
+    return message
 
 
 def ns_to_stamp(ns: int) -> Time:
@@ -109,8 +133,10 @@ def msg_to_state(msg: JointState) -> PlantState:
 
 def accel_to_msg(acceleration_m_s2: float, stamp: Time,
                  msg: AccelStamped | None = None) -> AccelStamped:
-    """A cart acceleration (m/s^2) as AccelStamped (accel.linear.x)."""
-    msg = msg if msg is not None else AccelStamped()
+    """A cart acceleration (m/s^2) as AccelStamped (accel.linear.x, in the rail's frame)."""
+    if msg is None:
+        msg = AccelStamped()
+        msg.header.frame_id = RAIL_FRAME
     msg.header.stamp = stamp
     msg.accel.linear.x = float(acceleration_m_s2)
     return msg
@@ -181,6 +207,26 @@ def msg_to_push(msg: Float64) -> float:
     if not math.isfinite(value):
         raise MessageError(f'push {value!r} rad/s is not finite')
     return value
+
+
+def armed_to_msg(armed: bool) -> Bool:
+    """The controller's arm state."""
+    return Bool(data=bool(armed))
+
+
+def msg_to_armed(msg: Bool) -> bool:
+    """Bool to the controller's arm state."""
+    return bool(msg.data)
+
+
+def push_from_cdr(data: bytes) -> float:
+    """A serialised std_msgs/Float64 push (as a raw subscription hands it); must be finite."""
+    if len(data) < 12:
+        raise MessageError(f'push of {len(data)} bytes is no std_msgs/Float64')
+    (value,) = (_DOUBLE_LE if data[1] == 1 else _DOUBLE_BE).unpack_from(data, 4)
+    if not math.isfinite(value):
+        raise MessageError(f'push {value!r} rad/s is not finite')
+    return float(value)
 
 
 def fill_trigger(response: Trigger.Response, success: bool, message: str) -> Trigger.Response:

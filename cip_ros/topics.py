@@ -3,7 +3,7 @@
 Every loop message carries, in ``header.stamp``, the stamp of the encoder sample it
 derives from, so per-hop and end-to-end latency can be computed from a bag. Names
 are relative to the node namespace (default ``/cip``), except ``/clock`` and
-``/diagnostics``.
+``/diagnostics``. docs/topics.md is generated from this module.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ ACCEL_STAMPED = 'geometry_msgs/msg/AccelStamped'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
 FLOAT64 = 'std_msgs/msg/Float64'
+BOOL = 'std_msgs/msg/Bool'
 TRIGGER = 'std_srvs/srv/Trigger'
 
 CART_JOINT = 'cart'
@@ -24,6 +25,10 @@ PENDULUM_JOINT = 'pendulum'
 CART_ENCODER = 'cart_encoder'
 PENDULUM_ENCODER = 'pendulum_encoder'
 STEPPER_JOINT = 'cart_stepper'
+
+
+RAIL_FRAME = 'rail'
+"""frame_id of the accelerations: the rail, the URDF's base link (urdf/cip_ros.urdf)."""
 
 
 class Topic(NamedTuple):
@@ -34,6 +39,8 @@ class Topic(NamedTuple):
     producer: str
     consumers: str
     content: str
+    rate: str = 'sample rate (1 kHz)'
+    qos: str = 'loop'
 
 
 ENCODER_COUNTS = Topic(
@@ -63,19 +70,28 @@ TRUE_STATE = Topic(
     'ground_truth/state', JOINT_STATE, 'plant_sim', 'analysis',
     'true state: name [cart, pendulum], position [m, rad], velocity [m/s, rad/s]')
 
+ARMED = Topic(
+    'controller/armed', BOOL, 'controller', 'stepper_driver, monitoring',
+    'whether the controller commands: the stepper driver follows commands only while it is '
+    'true', rate='on change', qos='latched')
+CLOCK_TOPIC = Topic(
+    '/clock', CLOCK, 'plant_sim (lock-step)', 'every loop node (use_sim_time)',
+    'simulated time: the stamp of the current sample', qos='clock')
 DIAGNOSTICS = Topic(
-    '/diagnostics', DIAGNOSTIC_ARRAY, 'every node, each diagnostics_period_s and at once on a '
-    'trip or a watchdog stop', 'recorder, monitoring',
-    'one DiagnosticStatus per node (name = the full node name): loop rate, latency, '
-    'rejected and dropped counts, armed / tripped / watchdog state (README "Safety")')
+    '/diagnostics', DIAGNOSTIC_ARRAY, 'every node', 'recorder, monitoring, '
+    'diagnostic_aggregator',
+    'one DiagnosticStatus per node, named "<node>: <task>": loop rate, latency, rejected and '
+    'dropped counts, armed / tripped / watchdog state (docs/diagnostics.md)',
+    rate='every diagnostics_period_s, and at once on a safety event', qos='diagnostics')
 PUSH = Topic(
     'push', FLOAT64, 'a test or an operator', 'plant_sim',
     'simulation only: a push on the pendulum, data = change of theta_dot (rad/s), applied '
-    'before the next sample')
+    'before the next sample', rate='on demand', qos='input')
 
 LOOP_TOPICS = (ENCODER_COUNTS, JOINT_POSITIONS, STATE_ESTIMATE, COMMAND, STEPPER_COMMAND,
                APPLIED_ACCELERATION, DISTURBANCE, TRUE_STATE)
 """Every per-sample topic, in loop order (recorded at the sample rate)."""
+ALL_TOPICS = (*LOOP_TOPICS, ARMED, CLOCK_TOPIC, DIAGNOSTICS, PUSH)
 
 
 class Service(NamedTuple):
@@ -87,10 +103,10 @@ class Service(NamedTuple):
     content: str
 
 
-ARM = Service('controller/arm', TRIGGER, 'controller',
+ARM = Service('controller/arm', TRIGGER, 'controller (~/arm)',
               'arm the controller; succeeds only from a safe state (upright, slow pendulum, '
               'slow cart inside the rail, fresh state estimate), otherwise says why not')
-DISARM = Service('controller/disarm', TRIGGER, 'controller',
+DISARM = Service('controller/disarm', TRIGGER, 'controller (~/disarm)',
                  'disarm the controller: it stops commanding and the stepper ramps to a stop')
 
 

@@ -30,7 +30,7 @@ from std_srvs.srv import Trigger
 from cip_ros.conversions import msg_to_accel, msg_to_health, msg_to_stepper
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import HealthReport
-from cip_ros.nodes.common import RECORDER_QOS
+from cip_ros.nodes.qos import RECORDER_QOS
 
 ROOT = Path(__file__).resolve().parents[1]
 _next_domain = [10 + os.getpid() % 50]
@@ -90,7 +90,7 @@ class Probe(Node):
     """Records ground truth and commands by sample stamp.
 
     It subscribes to the encoder counts too, so the plant can wait for it
-    (wait_for_subscribers = 2).
+    (sim.wait_for_subscribers = 2).
     """
 
     def __init__(self, on_command: Callable[[Probe, int, float], None] | None = None,
@@ -157,15 +157,6 @@ def stop_all(processes: list[subprocess.Popen[bytes]], timeout: float = 10.0) ->
 
 # Fault tests on a running graph ------------------------------------------------------
 
-COMPOSABLE = {
-    'plant_sim': 'cip_ros.nodes.plant_sim:PlantSim',
-    'encoder_driver': 'cip_ros.nodes.encoder_driver:EncoderDriver',
-    'state_estimator': 'cip_ros.nodes.state_estimator:StateEstimator',
-    'controller': 'cip_ros.nodes.controller:ControllerNode',
-    'stepper_driver': 'cip_ros.nodes.stepper_driver:StepperDriverNode',
-}
-
-
 def start_composed(nodes: list[str], args: list[str], domain_id: int,
                    log: Path) -> subprocess.Popen[bytes]:
     """Start the named nodes in one process (``python graph_tools.py NODE... --ros-args``)."""
@@ -177,13 +168,14 @@ def start_composed(nodes: list[str], args: list[str], domain_id: int,
 def _compose_main(argv: list[str]) -> int:
     import importlib
 
-    from cip_ros.nodes.common import spin_nodes
+    from cip_ros.graph.description import CLASSES
     from cip_ros.nodes.plant_sim import PlantSim
+    from cip_ros.nodes.spin import spin_nodes
 
     cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
     classes = []
     for name in argv[:cut]:
-        module, cls = COMPOSABLE[name].split(':')
+        module, cls = CLASSES[name].split(':')
         classes.append(getattr(importlib.import_module(module), cls))
 
     def finished(nodes: Sequence[Node]) -> Future[bool] | None:
@@ -313,7 +305,7 @@ class FaultProbe(Node):
         for received, r in reversed(self.reports):
             if received < since_ns:
                 return None
-            if r.name == node:
+            if dict(r.values).get('node') == node:
                 return r
         return None
 

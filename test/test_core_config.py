@@ -64,8 +64,8 @@ def test_scenarios_file() -> None:
 @pytest.mark.parametrize(('values', 'message'), [
     ({'alpha': 1.5}, 'alpha = 1.5 must be < 1'),
     ({'alpha': 0.0}, 'alpha = 0.0 must be > 0'),
-    ({'k_sw': 0}, 'k_sw = 0 must be > 0'),
-    ({'r': -1.0}, 'r = -1.0 must be > 0'),
+    ({'k_sw': 0}, 'k_sw = 0 must be >= 0.001'),
+    ({'r': -1.0}, 'r = -1.0 must be >= 1e-06'),
     ({'q_diag': [1, 2, 3]}, 'q_diag = [1, 2, 3] has 3 entries; it needs exactly 5'),
     ({'q_diag': [1, 2, -3, 0, 0]}, 'q_diag[2] = -3 must be >= 0'),
     ({'model.half_length_m': 0.0}, 'model.half_length_m = 0.0 must be > 0'),
@@ -97,7 +97,7 @@ def test_plain_and_ros_layouts(tmp_path: Path) -> None:
 def test_bad_file_names_file_and_parameter(tmp_path: Path) -> None:
     bad = tmp_path / 'bad.yaml'
     bad.write_text('/**:\n  ros__parameters:\n    k_sw: -2.0\n')
-    with pytest.raises(ConfigError, match=r'bad.yaml: k_sw = -2.0 must be > 0'):
+    with pytest.raises(ConfigError, match=r'bad.yaml: k_sw = -2.0 must be >= 0.001'):
         load_config(bad)
     broken = tmp_path / 'broken.yaml'
     broken.write_text('alpha: [0.5\n')

@@ -9,13 +9,12 @@ import sys
 
 from graph_tools import fresh_domain_id, ros_env
 import pytest
-from rclpy.parameter import Parameter
 import reference_loop as ref
 
 from cip_ros.analysis.bagdata import load_run
-from cip_ros.nodes.common import spin_nodes
-from cip_ros.nodes.recorder import Recorder
-from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+from cip_ros.graph.description import GraphArguments
+from cip_ros.nodes.sim_graph import compose, plant_finished
+from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import LOOP_TOPICS
 
 
@@ -25,14 +24,11 @@ def test_recorder_gets_every_sample_of_every_loop_topic(
     monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
     bag = tmp_path / 'bag'
 
-    def recorder(sim_time: bool) -> Recorder:
-        return Recorder(parameter_overrides=[
-            Parameter('use_sim_time', value=sim_time), Parameter('bag_path', value=str(bag)),
-            Parameter('storage', value=storage),
-            Parameter('metadata_json', value='{"controller_type": "smc", "alpha": 0.7}')])
-
-    code = spin_nodes(graph_factories([recorder], [Parameter('wait_for_subscribers', value=2)]),
-                      ['--ros-args', '-p', 'duration_s:=2.0'], until=plant_finished)
+    extra = {'recorder.storage': storage,
+             'recorder.metadata_json': '{"controller_type": "smc", "alpha": 0.7}'}
+    graph = GraphArguments(record=True, bag_path=str(bag), extra=extra)
+    code = spin_nodes(compose(graph), ['--ros-args', '-p', 'sim.duration_s:=2.0'],
+                      until=plant_finished)
     assert code == 0
     run = load_run(bag)
     assert (bag / 'metadata.yaml').is_file()
@@ -81,7 +77,7 @@ def test_experiment_rejects_a_bad_parameter_file(tmp_path: Path) -> None:
          '--out', str(tmp_path / 'r')], env=ros_env(fresh_domain_id()),
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
-    assert 'k_sw = 0.0 must be > 0' in result.stderr
+    assert 'k_sw = 0.0 must be >= 0.001' in result.stderr
 
 
 def test_recorder_process_leaves_a_complete_bag_on_sigterm(tmp_path: Path) -> None:
@@ -89,12 +85,12 @@ def test_recorder_process_leaves_a_complete_bag_on_sigterm(tmp_path: Path) -> No
     bag = tmp_path / 'bag'
     bindir = Path(sys.executable).parent
     recorder = subprocess.Popen([str(bindir / 'recorder'), '--ros-args', '-p',
-                                 f'bag_path:={bag}'], env=ros_env(domain),
+                                 f'recorder.bag_path:={bag}'], env=ros_env(domain),
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     # The plant waits for both subscribers of its counts: the encoder driver and
     # the recorder, which subscribes to them only once every other topic is matched.
-    graph = subprocess.run([str(bindir / 'sim_graph'), '--ros-args', '-p', 'duration_s:=2.0',
-                            '-p', 'wait_for_subscribers:=2'], env=ros_env(domain),
+    graph = subprocess.run([str(bindir / 'sim_graph'), '--ros-args', '-p', 'sim.duration_s:=2.0',
+                            '-p', 'sim.wait_for_subscribers:=2'], env=ros_env(domain),
                            capture_output=True, text=True, timeout=120)
     assert graph.returncode == 0, graph.stdout + graph.stderr
     recorder.terminate()  # SIGTERM

@@ -169,7 +169,7 @@ def test_five_processes_balance_in_lockstep(colcon_install: Path, tmp_path: Path
     loop = [ros2_run(colcon_install, exe, [*common, '-p', 'use_sim_time:=true'], domain,
                      tmp_path / f'{exe}.log') for exe in LOOP]
     plant = ros2_run(colcon_install, 'plant_sim',
-                     [*common, '-p', 'duration_s:=5.0', '-p', 'wait_for_subscribers:=2'],
+                     [*common, '-p', 'sim.duration_s:=5.0', '-p', 'sim.wait_for_subscribers:=2'],
                      domain, tmp_path / 'plant_sim.log')
     try:
         probe = _observe(domain, plant, timeout=180.0)

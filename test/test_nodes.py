@@ -27,10 +27,11 @@ from cip_ros.core.config import Config
 from cip_ros.core.records import JointPositions, StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
-from cip_ros.nodes.common import spin_nodes
+from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+from cip_ros.nodes.sim_graph import compose, plant_finished
+from cip_ros.nodes.spin import spin_nodes
 from cip_ros.nodes.state_estimator import StateEstimator
 from cip_ros.nodes.stepper_driver import StepperDriverNode
 
@@ -44,8 +45,8 @@ def _run_graph(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
     """
     monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
     nodes = nodes if nodes is not None else []
-    factories = graph_factories([lambda sim_time: make_probe()], created=nodes)
-    code = spin_nodes(factories, ['--ros-args', '-p', 'wait_for_subscribers:=2', *ros_args],
+    factories = compose(GraphArguments(), [make_probe], nodes)
+    code = spin_nodes(factories, ['--ros-args', '-p', 'sim.wait_for_subscribers:=2', *ros_args],
                       until=plant_finished)
     assert code == 0
     probe = nodes[-1]
@@ -57,7 +58,7 @@ def _run_graph(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
 def test_lockstep_graph_equals_offline_runner(monkeypatch: pytest.MonkeyPatch,
                                               stabilization: Scenario,
                                               controller: str) -> None:
-    probe, _ = _run_graph(monkeypatch, ['-p', 'duration_s:=4.0',
+    probe, _ = _run_graph(monkeypatch, ['-p', 'sim.duration_s:=4.0',
                                         '-p', f'controller_type:={controller}'])
     _, truth, commands = probe.arrays()
     config = Config()
@@ -81,7 +82,7 @@ def test_controller_switch_on_a_running_graph_is_bumpless(
                                                           value='ilqr')])[0]
             assert result.successful, result.reason
 
-    probe, graph = _run_graph(monkeypatch, ['-p', 'duration_s:=3.0',
+    probe, graph = _run_graph(monkeypatch, ['-p', 'sim.duration_s:=3.0',
                                             '-p', 'controller_type:=smc'],
                               lambda: Probe(on_command=switch), nodes)
     controller = next(x for x in graph if isinstance(x, ControllerNode))
@@ -106,7 +107,7 @@ def test_runtime_parameter_changes_are_validated(monkeypatch: pytest.MonkeyPatch
         for name, value, words in (('alpha', 1.5, ('alpha', '1.5', '1.0')),
                                    ('alpha', 0.0, ('alpha = 0.0 must be > 0',)),
                                    ('alpha', -0.1, ('alpha', '-0.1', '0.0')),
-                                   ('k_sw', 0.0, ('k_sw = 0.0 must be > 0',)),
+                                   ('k_sw', 0.0, ('k_sw', '0.0', '0.001')),
                                    ('gains.k', [1.0] * 5, ('computed by the node',))):
             result = node.set_parameters([Parameter(name, value=value)])[0]
             assert not result.successful
@@ -143,7 +144,7 @@ def test_estimator_keeps_its_estimate_unless_its_design_changes(
 
 def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     nodes: list[Node] = []
-    probe, graph = _run_graph(monkeypatch, ['-p', 'mode:=realtime', '-p', 'duration_s:=4.0'],
+    probe, graph = _run_graph(monkeypatch, ['-p', 'mode:=realtime', '-p', 'sim.duration_s:=4.0'],
                               nodes=nodes)
     plant = graph[0]
     assert isinstance(plant, PlantSim)
@@ -158,7 +159,7 @@ def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     assert len(truth) == 4001
     assert np.max(np.abs(truth[:, 2])) <= 0.125
     assert np.max(np.abs(truth[-1000:, 2])) < 0.03
-    assert len(plant.latencies_ns) > 0.8 * 4000
+    assert stats['replies'] > 0.8 * 4000
 
 
 def test_timers_that_are_reset_have_clocks_of_their_own(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -181,7 +182,7 @@ def test_timers_that_are_reset_have_clocks_of_their_own(monkeypatch: pytest.Monk
         done.set_result(True)
         return done
 
-    assert spin_nodes(graph_factories(), ['--ros-args', '-p', 'mode:=realtime'],
+    assert spin_nodes(compose(GraphArguments()), ['--ros-args', '-p', 'mode:=realtime'],
                       until=inspect) == 0
     assert len(resettable) == 2 and sum(users.values()) > 5
     assert [users[c] for c in resettable] == [1, 1]
@@ -227,7 +228,7 @@ def test_realtime_plant_runs_each_interval_at_the_newest_command(
         return lambda: nodes.append(cls()) or nodes[-1]  # type: ignore[func-returns-value]
 
     code = spin_nodes([make(PlantSim), make(lambda: _StepperStub(late))],
-                      ['--ros-args', '-p', 'mode:=realtime', '-p', 'duration_s:=1.0'],
+                      ['--ros-args', '-p', 'mode:=realtime', '-p', 'sim.duration_s:=1.0'],
                       until=lambda made: made[0].finished)  # type: ignore[attr-defined]
     assert code == 0
     plant = nodes[0]
@@ -246,9 +247,9 @@ def test_realtime_plant_runs_each_interval_at_the_newest_command(
         assert stats['latency_median_ms'] < 0.8
     # Each applied command sets the plant's count to the stub's: near 2 per sample (the
     # stub answered the held samples before the start too).
-    assert plant.held_samples >= 1
-    assert plant.plant.total_microsteps > 0.8 * 2 * 1000
-    assert plant.plant.total_microsteps <= 2 * (1000 + plant.held_samples)
+    assert plant.gate.held >= 1
+    assert plant.rig.plant.total_microsteps > 0.8 * 2 * 1000
+    assert plant.rig.plant.total_microsteps <= 2 * (1000 + plant.gate.held)
     assert 'end-to-end latency median' in plant.summary()
 
 
@@ -258,7 +259,7 @@ def test_recorder_durability_decides_which_publishers_it_records(
     from rclpy.experimental.events_executor import EventsExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile
 
-    from cip_ros.nodes.common import LOOP_PUBLISHER_QOS
+    from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS
     from cip_ros.nodes.recorder import Recorder
 
     with ros_context(private_domain_id()) as context:
@@ -272,9 +273,9 @@ def test_recorder_durability_decides_which_publishers_it_records(
         for k in range(1, 11):
             loop_pub.publish(conv.positions_to_msg(JointPositions(0.001 * k, 0.0),
                                                    conv.ns_to_stamp(k)))
-        recorder = Recorder(context=context, parameter_overrides=[
-            Parameter('bag_path', value=str(tmp_path / 'bag')),
-            Parameter('durability', value=durability)])
+        recorder = Recorder(context=context, namespace='/cip', parameter_overrides=[
+            Parameter('recorder.bag_path', value=str(tmp_path / 'bag')),
+            Parameter('recorder.durability', value=durability)])
         executor = EventsExecutor(context=context)
         executor.add_node(recorder)
         executor.add_node(node)

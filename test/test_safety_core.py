@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from cip_ros.core.config import check_value, StepperConfig
+from cip_ros.core.config import ALL_SPECS, check_value, node_specs, SafetyConfig, StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import PlantState
 from cip_ros.core.safety import (
@@ -15,20 +15,19 @@ from cip_ros.core.safety import (
     ArmingSupervisor,
     ArmState,
     braking_distance_m,
+    check_not_future,
     check_sample_age,
     check_stamp_order,
-    END_STOP_M,
     next_stepper_velocity,
     RailGuard,
-    SAFETY_SPECS,
-    safety_specs,
-    SOFT_LIMIT_M,
     stop_time_bound_s,
     StopRamp,
     Watchdog,
 )
 from cip_ros.core.stepper import StepperDriver
 
+SOFT_LIMIT_M = SafetyConfig().soft_limit_m
+END_STOP_M = SafetyConfig().end_stop_m
 DT = 0.001
 STEPPER = StepperConfig()
 UPRIGHT = PlantState(0.0, 0.0, 0.01, 0.0)
@@ -50,7 +49,7 @@ def test_braking_distance_and_stop_bound_closed_form() -> None:
     assert braking_distance_m(1.0, 20.0) == pytest.approx(0.025)
     assert braking_distance_m(-0.4, 20.0) == pytest.approx(0.004)
     # Timeout + v_max / a_max + margin, with the defaults: 0.02 + 0.05 + 0.1 s.
-    assert stop_time_bound_s(SAFETY_SPECS['safety.command_timeout_s'].default,
+    assert stop_time_bound_s(ALL_SPECS['safety.command_timeout_s'].default,
                              STEPPER.max_velocity_m_s,
                              STEPPER.max_acceleration_m_s2) == pytest.approx(0.17)
     with pytest.raises(ConfigError, match='must be > 0'):
@@ -215,18 +214,23 @@ def test_stamp_checks_name_the_stamps_and_the_limit() -> None:
     check_sample_age(now - 49_000_000, now, 50_000_000)
     with pytest.raises(MessageError, match=r'0.051 s old > safety.max_input_age_s = 0.05 s'):
         check_sample_age(now - 51_000_000, now, 50_000_000)
-    with pytest.raises(MessageError, match=r'0.200 s in the future'):
-        check_sample_age(now + 200_000_000, now, 50_000_000)
+    check_sample_age(now + 200_000_000, now, 50_000_000)  # the future is the next check's
+    check_not_future(now + 5_000_000, now, 5_000_000)
+    with pytest.raises(MessageError, match=r'0.005001 s ahead of the newest known time > '
+                                           r'safety.max_future_s = 0.005 s'):
+        check_not_future(now + 5_001_000, now, 5_000_000)
 
 
 def test_safety_specs_carry_units_descriptions_and_ranges() -> None:
-    for spec in SAFETY_SPECS.values():
-        assert spec.description and spec.name
+    safety = [s for s in ALL_SPECS.values() if s.name.startswith('safety.')]
+    assert len(safety) >= 12
+    for spec in safety:
+        assert spec.description and spec.name and spec.nodes
         assert spec.units or isinstance(spec.default, bool), spec.name
-    fall = SAFETY_SPECS['safety.fall_angle_rad']
+    fall = ALL_SPECS['safety.fall_angle_rad']
     with pytest.raises(ConfigError, match=r'safety.fall_angle_rad = 0.0 must be > 0'):
         check_value(fall, 0.0)
     with pytest.raises(ConfigError, match=r'safety.command_timeout_s = 0.0 must be >= 0.001'):
-        check_value(SAFETY_SPECS['safety.command_timeout_s'], 0.0)
-    with pytest.raises(ConfigError, match='unknown safety parameter'):
-        safety_specs('safety.nonsense')
+        check_value(ALL_SPECS['safety.command_timeout_s'], 0.0)
+    with pytest.raises(ConfigError, match="unknown node 'nonsense'"):
+        node_specs('nonsense')

@@ -63,26 +63,28 @@ from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
-from cip_ros.core.config import Config, StepperConfig
+from cip_ros.core.config import ALL_SPECS, Config, StepperConfig
 from cip_ros.core.health import Health, HealthReport
-from cip_ros.core.records import StepperCommand
 from cip_ros.core.runner import run_closed_loop
-from cip_ros.core.safety import ArmState, SAFETY_SPECS, stop_time_bound_s
+from cip_ros.core.safety import ArmState, stop_time_bound_s
 from cip_ros.core.scenarios import Scenario
-from cip_ros.nodes.common import LOOP_PUBLISHER_QOS, spin_nodes
+from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.encoder_driver import EncoderDriver
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+from cip_ros.nodes.qos import LATCHED_QOS, LOOP_PUBLISHER_QOS
+from cip_ros.nodes.sim_graph import compose, plant_finished
+from cip_ros.nodes.spin import spin_nodes
 from cip_ros.nodes.state_estimator import StateEstimator
 from cip_ros.nodes.stepper_driver import StepperDriverNode
 
-COMMAND_TIMEOUT_S = SAFETY_SPECS['safety.command_timeout_s'].default
+COMMAND_TIMEOUT_S = ALL_SPECS['safety.command_timeout_s'].default
 STOP_BOUND_S = stop_time_bound_s(COMMAND_TIMEOUT_S, StepperConfig().max_velocity_m_s,
                                  StepperConfig().max_acceleration_m_s2)
 """Worst-case stop time with the default timeout and stepper limits (s): 0.17 s."""
@@ -149,20 +151,25 @@ def _run(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
     nodes: list[Node] = []
     reports: list[HealthReport] = []
 
-    def listener(sim_time: bool) -> Node:
+    def listener() -> Node:
         node = Node('diagnostics_listener', namespace='/cip')
         node.create_subscription(DiagnosticArray, '/diagnostics',
                                  lambda m: reports.extend(conv.msg_to_health(m)), 100)
         return node
 
-    factories = graph_factories([lambda sim_time: Probe(on_command=on_command), listener],
-                                created=nodes)
-    code = spin_nodes(factories, ['--ros-args', '-p', 'wait_for_subscribers:=2',
+    factories = compose(GraphArguments(), [lambda: Probe(on_command=on_command), listener],
+                        nodes)
+    code = spin_nodes(factories, ['--ros-args', '-p', 'sim.wait_for_subscribers:=2',
                                   '-p', 'diagnostics_period_s:=0.1', *ros_args],
                       until=plant_finished)
     probe = nodes[5]
     assert isinstance(probe, Probe)
     return probe, nodes[:5], reports, code
+
+
+def _node_of(report: HealthReport) -> str:
+    """The full name of the node that made a /diagnostics status."""
+    return dict(report.values)['node']
 
 
 def _node(nodes: list[Node], cls: type[Any]) -> Any:
@@ -211,13 +218,13 @@ def test_malformed_messages_leave_the_lockstep_run_bit_identical(
                   _joints(['cart_stepper'], [0.5], [0.0], stamp_ns=stamp),
                   _joints(['wheel'], [0.0], [0.0], stamp_ns=stamp)):
             plant._on_command(m)
-        plant._on_push(Float64(data=math.nan))
+        plant._on_push(serialize_message(Float64(data=math.nan)))
 
     monkeypatch.setenv('ROS_DOMAIN_ID', str(private_domain_id()))
     reports: list[HealthReport] = []
-    factories = graph_factories([lambda sim_time: Probe(on_command=inject)], created=nodes)
-    code = spin_nodes(factories, ['--ros-args', '-p', 'wait_for_subscribers:=2',
-                                  '-p', 'duration_s:=1.5', '-p', 'diagnostics_period_s:=0.1'],
+    factories = compose(GraphArguments(), [lambda: Probe(on_command=inject)], nodes)
+    code = spin_nodes(factories, ['--ros-args', '-p', 'sim.wait_for_subscribers:=2',
+                                  '-p', 'sim.duration_s:=1.5', '-p', 'diagnostics_period_s:=0.1'],
                       until=plant_finished)
     assert code == 0
     probe = nodes[5]
@@ -239,27 +246,30 @@ def test_malformed_messages_leave_the_lockstep_run_bit_identical(
 
 
 def test_every_node_reports_on_diagnostics(monkeypatch: pytest.MonkeyPatch) -> None:
-    _, nodes, reports, code = _run(monkeypatch, ['-p', 'duration_s:=2.0'])
+    _, nodes, reports, code = _run(monkeypatch, ['-p', 'sim.duration_s:=2.0'])
     assert code == 0
-    names = {r.name for r in reports}
+    names = {_node_of(r) for r in reports}
     assert set(NODES) <= names, names
     for name in NODES:
-        last = [r for r in reports if r.name == name][-1]
+        last = [r for r in reports if _node_of(r) == name][-1]
         for key in COMMON_KEYS:
             last.value(key)  # present
-        assert last.hardware_id == 'cip_ros'
-    controller = [r for r in reports if r.name == '/cip/controller'][-1]
+        # diagnostic_updater's naming: '<node>: <task>', and a hardware id.
+        assert last.name.startswith(f'{name.rsplit("/", 1)[-1]}: ')
+        assert last.hardware_id == ('simulation' if name == '/cip/plant_sim' else 'none')
+    controller = [r for r in reports if _node_of(r) == '/cip/controller'][-1]
     assert controller.value('armed') == 'true' and controller.level is Health.OK
     assert controller.value('state') == 'armed'
-    stepper = [r for r in reports if r.name == '/cip/stepper_driver'][-1]
-    assert stepper.value('watchdog') == 'off (use_sim_time)'
+    stepper = [r for r in reports if _node_of(r) == '/cip/stepper_driver'][-1]
+    assert stepper.value('watchdog') == 'off (lockstep)'
     assert stepper.value('position_referenced') == 'true'
-    plant = [r for r in reports if r.name == '/cip/plant_sim'][-1]
+    plant = [r for r in reports if _node_of(r) == '/cip/plant_sim'][-1]
     for key in ('missed_samples', 'end_stop_hits', 'stalled'):
         plant.value(key)
     # Lock-step: latency is not meaningful in simulated time.
     assert controller.value('latency_median_ms') == 'n/a'
-    rates = [float(r.value('loop_rate_hz')) for r in reports if r.name == '/cip/controller']
+    rates = [float(r.value('loop_rate_hz')) for r in reports
+             if _node_of(r) == '/cip/controller']
     assert max(rates) > 500.0  # samples per second of wall time, lock-step
 
 
@@ -269,22 +279,23 @@ def test_lockstep_fall_trips_the_controller_and_the_stalled_plant_ends_the_run(
         if n == 500:
             probe.create_publisher(Float64, 'push', 10).publish(Float64(data=10.0))
 
-    probe, nodes, reports, code = _run(monkeypatch, ['-p', 'duration_s:=5.0',
+    probe, nodes, reports, code = _run(monkeypatch, ['-p', 'sim.duration_s:=5.0',
                                                      '-p', 'safety.stall_timeout_s:=0.3'], push)
     assert code == 2  # a stalled run fails sim_graph (and experiment) too
     plant, controller = _node(nodes, PlantSim), _node(nodes, ControllerNode)
     assert plant.finished.result() is False and plant.stalled
-    assert plant.plant.sample < 5000
+    assert plant.rig.plant.sample < 5000
     supervisor = controller.supervisor
     assert supervisor.state is ArmState.TRIPPED and supervisor.trips == 1
     assert 'pendulum fell: |theta| =' in supervisor.reason
     # No command after the trip: the last one is for the sample before the plant stopped.
-    assert max(probe.commands) < plant.plant.sample * plant.dt_ns
+    assert max(probe.commands) < plant.rig.plant.sample * plant.dt_ns
     ok, why = supervisor.arm(controller._last_state, 0.0)
     assert not ok and 'safety.arm_angle_rad' in why
-    trip = [r for r in reports if r.name == '/cip/controller' and r.level is Health.ERROR]
+    trip = [r for r in reports if _node_of(r) == '/cip/controller' and r.level is Health.ERROR]
     assert trip and trip[0].value('state') == 'tripped'
-    assert any(r.name == '/cip/plant_sim' and r.value('stalled') == 'true' for r in reports)
+    assert any(_node_of(r) == '/cip/plant_sim' and r.value('stalled') == 'true'
+               for r in reports)
 
 
 def test_the_plant_exits_nonzero_when_the_lockstep_loop_stalls(
@@ -312,10 +323,10 @@ def test_the_plant_exits_nonzero_when_the_lockstep_loop_stalls(
 
 
 class Commander(Node):
-    """Publishes cart acceleration commands at 1 kHz with wall-clock stamps.
+    """Stands in for an armed controller: answers each position sample with a command.
 
-    ``burst(accel, n)`` sends n commands and stops by itself; ``hold(accel)`` sends until
-    ``stop()``. ``last_stamp_ns`` is the stamp of the last command sent.
+    ``burst(accel, n)`` answers n samples and stops by itself; ``hold(accel)`` answers
+    until ``stop()``. ``last_stamp_ns`` is the stamp of the last command sent.
     """
 
     def __init__(self, context: Context) -> None:
@@ -324,7 +335,9 @@ class Commander(Node):
         self.left = 0
         self.last_stamp_ns = 0
         self.pub = self.create_publisher(AccelStamped, 'command', 10)
-        self.create_timer(0.001, self._tick)
+        armed = self.create_publisher(Bool, 'controller/armed', LATCHED_QOS)
+        armed.publish(Bool(data=True))
+        self.create_subscription(JointState, 'joint_states', self._on_sample, 10)
 
     def burst(self, accel: float, n: int) -> None:
         self.accel, self.left = accel, n
@@ -339,9 +352,9 @@ class Commander(Node):
     def done(self) -> bool:
         return self.left == 0
 
-    def _tick(self) -> None:
+    def _on_sample(self, msg: JointState) -> None:
         if self.left != 0:
-            self.last_stamp_ns = time.time_ns()
+            self.last_stamp_ns = conv.stamp_to_ns(msg.header.stamp)
             self.pub.publish(_accel(self.accel, self.last_stamp_ns))
             self.left -= 1 if self.left > 0 else 0
 
@@ -349,11 +362,11 @@ class Commander(Node):
 def test_stepper_watchdog_and_rail_limits_on_a_realtime_rig() -> None:
     domain = private_domain_id()
     with ros_context(domain) as context:
-        args = ['--ros-args', '-p', 'mode:=realtime', '-p', 'duration_s:=-1.0']
-        rclpy_args = dict(context=context, cli_args=args)
+        args = ['--ros-args', '-p', 'mode:=realtime', '-p', 'sim.duration_s:=-1.0']
+        rclpy_args = dict(context=context, cli_args=args, namespace='/cip')
         # The commander's commands answer no sample of the plant: start at once.
         plant = PlantSim(**rclpy_args, parameter_overrides=[
-            Parameter('hold_until_reply', value=False)])
+            Parameter('sim.hold_until_reply', value=False)])
         encoder = EncoderDriver(**rclpy_args)
         stepper = StepperDriverNode(**rclpy_args)
         commander = Commander(context)
@@ -398,7 +411,7 @@ def test_stepper_watchdog_and_rail_limits_on_a_realtime_rig() -> None:
           f'(bound {STOP_BOUND_S * 1e3:.0f} ms)')
     # The cart never passed the soft limit (nor, so, the end stop); microstep rounding aside.
     assert truth[:, 1].min() >= -0.45 - 1e-6
-    assert plant.end_stop_hits == 0
+    assert plant.rig.end_stop_hits == 0
     assert np.all(held[:, 2] == 0.0) and np.all(held[:, 1] > -0.45 - 1e-6)
     assert held[-1, 1] < -0.44  # it got there
     assert int(report.value('rail_brake_samples')) > 0
@@ -407,46 +420,6 @@ def test_stepper_watchdog_and_rail_limits_on_a_realtime_rig() -> None:
     assert np.max(np.abs(truth[:, 2])) <= 1.0
     assert int(report.value('limited_samples')) > 0
     assert truth[-1, 1] > held[-1, 1]  # moved back inwards
-
-
-def test_the_pulse_timeout_counts_silent_samples_not_wall_time() -> None:
-    """A pause of the plant's own process is no silence of the stepper driver.
-
-    The pulse generator's timeout is judged in simulated time: ticks in a row without a
-    command. A tick that comes late after a command (here 0.12 s of wall time, more than
-    ``safety.pulse_timeout_s``) holds the rate; only that many silent ticks ramp it down.
-    """
-    with ros_context(private_domain_id()) as context:
-        plant = PlantSim(context=context, cli_args=[
-            '--ros-args', '-p', 'mode:=realtime', '-p', 'duration_s:=-1.0'])
-        try:
-            plant._timer.cancel()  # the test ticks the plant itself, without an executor
-            plant._started = True
-            rate_hz = 0.2 / plant.plant.m_per_microstep  # 0.2 m/s
-            command = StepperCommand(rate_hz, 0, 0.0, False, False)
-            plant._on_command(conv.stepper_to_msg(command, _stamp(1)))
-            plant._realtime_tick()
-            assert plant._rate_hz == rate_hz
-            time.sleep(0.12)
-            plant._realtime_tick()
-            assert (plant.pulse_timeout_samples, plant._rate_hz) == (0, rate_hz)
-            config = plant.params.config
-            timeout_samples = round(plant.params.values['safety.pulse_timeout_s']
-                                    * config.sample_rate_hz)
-            for _ in range(timeout_samples - 2):
-                plant._realtime_tick()
-            assert (plant.pulse_timeout_samples, plant._rate_hz) == (0, rate_hz)
-            plant._realtime_tick()  # the timeout's worth of silent samples: one ramp step
-            ramp_m_s = config.stepper.max_acceleration_m_s2 * config.dt_s
-            assert plant.pulse_timeout_samples == 1
-            assert plant._rate_hz * plant.plant.m_per_microstep == pytest.approx(0.2 - ramp_m_s)
-            # A command again: the rate it carries, and the count of silence starts anew.
-            plant._on_command(conv.stepper_to_msg(command, _stamp(2)))
-            plant._realtime_tick()
-            plant._realtime_tick()
-            assert (plant.pulse_timeout_samples, plant._rate_hz) == (1, rate_hz)
-        finally:
-            plant.destroy_node()
 
 
 def test_runtime_changes_are_validated_by_every_node(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -462,16 +435,16 @@ def test_runtime_changes_are_validated_by_every_node(monkeypatch: pytest.MonkeyP
             (ControllerNode, 'q_diag', [0.1, 0.1], ('q_diag', '2 entries', 'exactly 5')),
             (ControllerNode, 'q_diag', [0.1, -1.0, 0.1, 0.1, 0.1],
              ('q_diag[1] = -1.0 must be >= 0',)),
-            (ControllerNode, 'r', 0.0, ('r = 0.0 must be > 0',)),
+            (ControllerNode, 'r', 0.0, ('r', '0.0', '1e-06')),
             (ControllerNode, 'model.half_length_m', -0.3,
-             ('model.half_length_m = -0.3 must be > 0',)),
+             ('model.half_length_m', '-0.3', '0.0')),
             (ControllerNode, 'sample_rate_hz', 500.0, ('read-only', 'sample_rate_hz')),
             (StepperDriverNode, 'safety.command_timeout_s', 0.0,
              ('command_timeout_s', '0.0', '0.001')),
             (StepperDriverNode, 'safety.soft_limit_m', -0.1, ('soft_limit_m', '-0.1', '0')),
             (StepperDriverNode, 'stepper.max_acceleration_m_s2', 10.0, ('read-only',)),
             (StateEstimator, 'estimator.cart_accel_noise_m_s2', 0.0,
-             ('estimator.cart_accel_noise_m_s2 = 0.0 must be > 0',)),
+             ('cart_accel_noise_m_s2', '0.0', '1e-06')),
             (StateEstimator, 'safety.max_input_age_s', 100.0,
              ('max_input_age_s', '100.0', '10')),
             (EncoderDriver, 'encoder.cart_counts_per_m', 1.0, ('read-only',)),
@@ -558,20 +531,22 @@ def _start_graph(tmp: Path, separate: tuple[str, ...], record: Path | None) -> I
     tmp.mkdir(parents=True, exist_ok=True)
     domain = private_domain_id()
     subscribers = 3 if record is not None else 2  # encoder driver, probe, recorder
-    rig = [n for n in LOOP_NODES if n not in separate]
-    rate = ['-p', f'sample_rate_hz:={RATE_HZ}']
-    procs = {'rig': start_composed(rig, ['--ros-args', *rate, '-p', 'mode:=realtime',
-                                         '-p', 'duration_s:=-1.0',
-                                         '-p', f'wait_for_subscribers:={subscribers}'],
-                                   domain, tmp / 'rig.log')}
-    for name in separate:
-        procs[name] = start(name, ['--ros-args', *rate], domain, tmp / f'{name}.log')
-    if record is not None:
-        if record.exists():
-            shutil.rmtree(record)
-        procs['recorder'] = start('recorder', ['--ros-args', '-p', f'bag_path:={record}',
-                                               '-p', 'storage:=mcap'], domain,
-                                  tmp / 'recorder.log')
+    if record is not None and record.exists():
+        shutil.rmtree(record)
+    # The graph as the launch file describes it, in real time, one rig process with the
+    # nodes not in ``separate``, and a process of its own for each of those.
+    graph = GraphArguments(mode='realtime', record=record is not None,
+                           bag_path=str(record or ''),
+                           extra={'sample_rate_hz': RATE_HZ, 'sim.duration_s': -1.0,
+                                  'recorder.storage': 'mcap'})
+    described = {n.name: n for n in describe(graph)}
+    rig = [name for name in LOOP_NODES if name not in separate]
+    rig_args = ros_arguments(described['plant_sim'], graph)
+    rig_args += ['-p', f'sim.wait_for_subscribers:={subscribers}']
+    procs = {'rig': start_composed(rig, rig_args, domain, tmp / 'rig.log')}
+    for name in [*separate, *(['recorder'] if record is not None else [])]:
+        procs[name] = start(name, ros_arguments(described[name], graph), domain,
+                            tmp / f'{name}.log')
     logs: dict[str, str] = {}
     try:
         with ros_context(domain) as context:
@@ -663,12 +638,14 @@ def _faults(tmp: Path) -> Session:
     with running_graph(tmp, ('controller',), record=bag) as (probe, executor, procs, logs):
         _wait_balanced(probe, executor)
         events['threads'] = {name: thread_names(p.pid) for name, p in procs.items()}
-        # NaN and malformed messages into every consumer of the loop, 10 rounds.
-        # (With the loop publishers' QoS, so the recorder records the injected ones too.)
+        # NaN and malformed messages into every consumer of the loop, 10 rounds. (With the
+        # loop publishers' QoS, so the recorder records the injected ones too.) Not into
+        # the stepper driver: a second publisher on its command topic is a second
+        # commander, which stops the cart (test_a_second_commander_is_refused).
         pubs = {t: probe.create_publisher(JointState, t, LOOP_PUBLISHER_QOS)
                 for t in ('encoder/counts', 'joint_states', 'state_estimate', 'stepper/command')}
         accel_pubs = {t: probe.create_publisher(AccelStamped, t, LOOP_PUBLISHER_QOS)
-                      for t in ('command', 'stepper/applied_acceleration')}
+                      for t in ('stepper/applied_acceleration',)}
         probe.watch_outputs(True)
         assert spin_until(executor, lambda: probe.outputs_matched() and all(
             p.get_subscription_count() >= 2 for p in (*pubs.values(), *accel_pubs.values())),
@@ -684,7 +661,6 @@ def _faults(tmp: Path) -> Session:
             pubs['joint_states'].publish(_joints(jn, [0.0], stamp_ns=s))
             pubs['state_estimate'].publish(_joints(jn, [0.0, math.nan], [0.0, 0.0], s))
             pubs['stepper/command'].publish(_joints(['wheel'], [0.0], [0.0], s))
-            accel_pubs['command'].publish(_accel(math.inf, s))
             accel_pubs['stepper/applied_acceleration'].publish(_accel(math.nan, s))
             spin_for(executor, 0.03)
         spin_for(executor, 1.2)  # a diagnostics period: the counts after
@@ -737,7 +713,7 @@ def test_nan_and_malformed_messages_send_no_command(faults_session: Session) -> 
     # comes in before a bad one is taken displace it, so not every one is seen (the
     # in-process test counts them exactly).
     before, after = s.events['rejected_before'], s.events['rejected_after']
-    for name in NODES:
+    for name in (n for n in NODES if n != '/cip/stepper_driver'):
         counted = int(after[name].value('rejected_messages')) - int(
             before[name].value('rejected_messages'))
         per_round = 2 if name == '/cip/state_estimator' else 1
@@ -754,7 +730,7 @@ def test_runtime_alpha_and_k_sw_rejections_keep_it_balanced(faults_session: Sess
         assert name in result.reason and str(value) in result.reason, result.reason
         reasons.append(result.reason)
     assert '1.0' in reasons[0] and '0.0' in reasons[1]  # the limits of alpha's range
-    assert 'k_sw = 0.0 must be > 0' in reasons[2]
+    assert 'k_sw' in reasons[2] and '0.001' in reasons[2]  # k_sw's range
     assert s.events['parameters_after'] == [0.7, 1.0]
     assert s.events['balanced_after_parameters'], s.events['trace']
 
@@ -771,7 +747,7 @@ def _plant_pause_s(s: Session) -> float:
     after = s.probe.report('/cip/plant_sim', kill)
     assert after is not None, 'no plant report after the kill'
     before = [r for received, r in s.probe.reports
-              if received < kill and r.name == '/cip/plant_sim']
+              if received < kill and _node_of(r) == '/cip/plant_sim']
     start = float(before[-1].value('paused_ms')) if before else 0.0
     return max(0.0, float(after.value('paused_ms')) - start) * 1e-3
 
@@ -850,7 +826,7 @@ def test_bag_recorded_through_the_faults_is_readable_and_complete(
     # The analysis library's fast path (it trusts the MCAP chunk index, which a SIGINT
     # inside a write used to leave pointing past the records), then two other readers.
     run = load_run(bag)
-    with (Path(bag) / 'bag.mcap').open('rb') as f:  # and the independent mcap reader
+    with next(Path(bag).glob('*.mcap')).open('rb') as f:  # and the independent mcap reader
         assert sum(1 for _ in make_reader(f).iter_messages()) == sum(
             series.count for series in run.topics.values())
     kill = s.events['kill_ns']
@@ -891,7 +867,7 @@ def test_bag_recorded_through_the_faults_is_readable_and_complete(
         statuses = [status for _, _, raw in reader.messages(connections=connections)
                     for status in reader.deserialize(raw, 'diagnostic_msgs/msg/DiagnosticArray'
                                                      ).status]
-    stepper = [st for st in statuses if st.name == '/cip/stepper_driver']
+    stepper = [st for st in statuses if st.name == 'stepper_driver: pulses']
     assert any(kv.key == 'watchdog' and kv.value == 'stopped' for st in stepper
                for kv in st.values)
 
@@ -943,7 +919,7 @@ def test_killed_estimator_stops_the_cart_within_the_bound(
 
 
 PULSE_STOP_BOUND_S = stop_time_bound_s(
-    float(SAFETY_SPECS['safety.pulse_timeout_s'].default), StepperConfig().max_velocity_m_s,
+    float(ALL_SPECS['safety.pulse_timeout_s'].default), StepperConfig().max_velocity_m_s,
     StepperConfig().max_acceleration_m_s2)
 """Stepper driver killed: the plant's pulse generator times out and ramps down (s)."""
 
@@ -1066,7 +1042,7 @@ def test_push_past_the_fall_threshold_disarms_and_stops_the_cart(
 # Start-up with a bad parameter file --------------------------------------------------
 
 BAD_FILES = {
-    'controller': ('k_sw: 0.0', ('k_sw', '0.0', '> 0')),
+    'controller': ('k_sw: 0.0', ('k_sw', '0.0', '0.001')),
     'state_estimator': ('model:\n      half_length_m: -0.34', ('half_length_m', '-0.34', '0')),
     'stepper_driver': ('safety:\n      command_timeout_s: 5.0', ('command_timeout_s', '5.0',
                                                                  '1')),

@@ -18,3 +18,24 @@ TABLE_III: dict[float, dict[str, float]] = {
 
 # Text of Section IV: peak cart excursion in stabilisation (m).
 PEAK_CART_M: dict[str, float] = {'ilqr': 0.26, 'smc': 0.18}
+
+
+def paper_row(controller_type: str, alpha: float | None, scenario: str | None
+              ) -> dict[str, float] | None:
+    """The paper's figures a run is comparable with; None for runs the paper did not make.
+
+    Tables II and III are the stabilisation experiment: ILQR is Table II's row; SMC is
+    Table III's row of its alpha (0.7, Table II's SMC, when alpha is None); the peak cart
+    excursion of the text comes with the ILQR and the alpha 0.7 SMC rows.
+    """
+    if scenario != 'stabilization':
+        return None
+    if controller_type == 'ilqr':
+        return {**TABLE_II['ilqr'], 'peak_cart_m': PEAK_CART_M['ilqr']}
+    if controller_type != 'smc':
+        return None
+    key = 0.7 if alpha is None else round(alpha, 3)
+    row = TABLE_III.get(key)
+    if row is None:
+        return None
+    return {**row, **({'peak_cart_m': PEAK_CART_M['smc']} if key == 0.7 else {})}

@@ -26,77 +26,16 @@ stops at +-0.5 m and soft limits at +-0.45 m; the paper's stabilisation runs pea
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import StrEnum
 import math
-from typing import Any
 
-from cip_ros.core.config import ParameterSpec, StepperConfig
+from cip_ros.core.config import SafetyConfig, StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import PlantState
 
-END_STOP_M = 0.5
-"""Assumed distance of the rail's end stops from the cart's home (m)."""
-SOFT_LIMIT_M = 0.45
-"""Assumed soft limit of the cart position, inside the end stops (m)."""
 SCHEDULING_MARGIN_S = 0.1
 """Allowance for timer gaps and process scheduling in ``stop_time_bound_s`` (s)."""
-
-
-def _spec(name: str, default: Any, units: str, description: str, *,
-          low: float | None = None, high: float | None = None, low_open: bool = False,
-          high_open: bool = False) -> ParameterSpec:
-    return ParameterSpec(name, default, units, description, low, high, low_open, high_open,
-                         None, None)
-
-
-SAFETY_SPECS: dict[str, ParameterSpec] = {s.name: s for s in (
-    _spec('safety.fall_angle_rad', 0.5, 'rad', 'controller: |theta| beyond which the '
-          'pendulum counts as fallen; the controller trips and stops commanding',
-          low=0.0, high=math.pi / 2, low_open=True),
-    _spec('safety.arm_angle_rad', 0.2, 'rad', 'controller: largest |theta| from which it '
-          'arms', low=0.0, high=math.pi / 2, low_open=True),
-    _spec('safety.arm_rate_rad_s', 0.5, 'rad/s', 'controller: largest |theta_dot| from '
-          'which it arms', low=0.0, low_open=True),
-    _spec('safety.arm_speed_m_s', 0.05, 'm/s', 'controller: largest cart speed from which '
-          'it arms', low=0.0, low_open=True),
-    _spec('safety.arm_on_start', True, '', 'controller: arm on the first state estimate if '
-          'that state is safe (false: wait for the arm service)'),
-    _spec('safety.state_timeout_s', 0.2, 's', 'controller (wall clock only): trip when no '
-          'state estimate has arrived for this long', low=0.001, high=10.0),
-    _spec('safety.soft_limit_m', SOFT_LIMIT_M, 'm', 'cart rail soft limit |x|, inside the '
-          'end stops (assumed rail; the paper gives none): the stepper brakes so the cart '
-          'stops inside it, the controller trips when its stopping point leaves it',
-          low=0.0, low_open=True),
-    _spec('safety.end_stop_m', END_STOP_M, 'm', 'plant_sim: |x| of the rail end stops '
-          '(assumed); reaching one is reported as an error', low=0.0, low_open=True),
-    _spec('safety.command_timeout_s', 0.02, 's', 'stepper_driver (wall clock only): ramp '
-          'to a stop at the acceleration limit when no valid command has come for this '
-          'long', low=0.001, high=1.0),
-    _spec('safety.max_input_age_s', 0.1, 's', 'wall clock only: reject input samples '
-          'whose stamp is older than this, or this far in the future', low=0.001,
-          high=10.0),
-    _spec('safety.pulse_timeout_s', 0.05, 's', 'plant_sim real time: like a pulse '
-          'generator with a command timeout, ramp the step rate to 0 at '
-          'stepper.max_acceleration_m_s2 once no stepper command has come for this long, '
-          'counted in samples (0 = keep the last rate, as a bare pulse generator does)',
-          low=0.0, high=10.0),
-    _spec('safety.stall_timeout_s', 5.0, 's', 'plant_sim lockstep: end the run with an '
-          'error when the loop has given no command for this long (0 = wait forever)',
-          low=0.0),
-    _spec('diagnostics_period_s', 1.0, 's', 'period of the /diagnostics status', low=0.05,
-          high=60.0),
-)}
-
-
-def safety_specs(*names: str) -> list[ParameterSpec]:
-    """The specs of the named safety parameters (each node declares its own subset)."""
-    unknown = [n for n in names if n not in SAFETY_SPECS]
-    if unknown:
-        raise ConfigError(f'unknown safety parameter(s) {", ".join(unknown)}; known: '
-                          f'{", ".join(SAFETY_SPECS)}')
-    return [SAFETY_SPECS[n] for n in names]
 
 
 def check_stamp_order(stamp_ns: int, last_ns: int) -> None:
@@ -106,14 +45,24 @@ def check_stamp_order(stamp_ns: int, last_ns: int) -> None:
 
 
 def check_sample_age(stamp_ns: int, now_ns: int, max_age_ns: int) -> None:
-    """Raise MessageError when a wall-clock stamp is too old, or as far in the future."""
+    """Raise MessageError when a wall-clock stamp is older than ``max_age_ns``."""
     age = now_ns - stamp_ns
     if age > max_age_ns:
         raise MessageError(f'stamp is {age * 1e-9:.3f} s old > safety.max_input_age_s = '
                            f'{max_age_ns * 1e-9:g} s')
-    if age < -max_age_ns:
-        raise MessageError(f'stamp lies {-age * 1e-9:.3f} s in the future > '
-                           f'safety.max_input_age_s = {max_age_ns * 1e-9:g} s')
+
+
+def check_not_future(stamp_ns: int, reference_ns: int, tolerance_ns: int) -> None:
+    """Raise MessageError when a stamp lies more than ``tolerance_ns`` after the reference.
+
+    The reference is the receiver's wall clock in real time, and in lock-step the newest
+    sample it knows (the simulation's /clock, or the newest encoder sample it has seen):
+    no input of the loop can be newer than the sample it derives from.
+    """
+    ahead = stamp_ns - reference_ns
+    if ahead > tolerance_ns:
+        raise MessageError(f'stamp lies {ahead * 1e-9:.6f} s ahead of the newest known time > '
+                           f'safety.max_future_s = {tolerance_ns * 1e-9:g} s')
 
 
 def braking_distance_m(velocity_m_s: float, deceleration_m_s2: float) -> float:
@@ -274,7 +223,7 @@ class ArmingLimits:
     arm_angle_rad: float = 0.2
     arm_rate_rad_s: float = 0.5
     arm_speed_m_s: float = 0.05
-    soft_limit_m: float = SOFT_LIMIT_M
+    soft_limit_m: float = SafetyConfig().soft_limit_m
     deceleration_m_s2: float = 20.0
     state_timeout_s: float = 0.2
 
@@ -290,15 +239,11 @@ class ArmingLimits:
                               f'controller would trip at once')
 
     @classmethod
-    def from_values(cls, values: Mapping[str, Any],
-                    deceleration_m_s2: float) -> ArmingLimits:
-        """Limits from a node's ``safety.*`` parameter values."""
-        return cls(float(values['safety.fall_angle_rad']),
-                   float(values['safety.arm_angle_rad']),
-                   float(values['safety.arm_rate_rad_s']),
-                   float(values['safety.arm_speed_m_s']),
-                   float(values['safety.soft_limit_m']), deceleration_m_s2,
-                   float(values['safety.state_timeout_s']))
+    def from_config(cls, safety: SafetyConfig, deceleration_m_s2: float) -> ArmingLimits:
+        """The supervisor's limits from the safety configuration."""
+        return cls(safety.fall_angle_rad, safety.arm_angle_rad, safety.arm_rate_rad_s,
+                   safety.arm_speed_m_s, safety.soft_limit_m, deceleration_m_s2,
+                   safety.state_timeout_s)
 
 
 class ArmingSupervisor:

@@ -1,32 +1,32 @@
 """controller: the swappable ILQR / integral SMC balancing controller.
 
 ``controller_type`` selects the law; ``alpha``, ``k_sw``, ``q_diag``, ``r`` and the
-``model.*`` parameters are its design. Gains are designed at start and again on
-every accepted change, and published as the parameters ``gains.k`` (ILQR, eq. 14)
-and ``gains.c`` (sliding surface, eq. 13). A change on a running loop is bumpless:
-the new controller's integral state is set so that its first command equals the
-last one sent.
+``model.*`` parameters are its design. Gains are designed at start and on every accepted
+change, and published as the parameters ``gains.k`` (ILQR, eq. 14) and ``gains.c``
+(sliding surface, eq. 13). A change on a running loop is bumpless: the new controller's
+integral state is solved for so that its first command equals the last one sent; a
+change whose transfer cannot be computed (for example an integral state that overflows)
+is rejected with the reason and the old controller runs on.
 
-Safety (cip_ros.core.safety.ArmingSupervisor): the controller commands only while
-armed. It trips (disarms, latched) when the estimated |theta| exceeds
-``safety.fall_angle_rad``, when the cart's stopping point leaves
-+-``safety.soft_limit_m``, or, on a wall clock, when no state estimate has come for
-``safety.state_timeout_s``; it then publishes no command and the stepper driver's
-watchdog ramps the cart to a stop. ``~/arm`` (std_srvs/Trigger) re-arms, with a fresh
-integral state, only from a safe state and otherwise says why not; ``~/disarm``
-stops commanding on request. With ``safety.arm_on_start`` it arms on the first state
-estimate if that state is safe.
+Safety (cip_ros.core.safety.ArmingSupervisor; docs/safety.md): the controller commands
+only while armed, and says so on ``controller/armed``. It trips (disarms, latched) when the
+estimated |theta| exceeds ``safety.fall_angle_rad``, when the cart's stopping point leaves
++-``safety.soft_limit_m``, in real time when no state estimate has come for
+``safety.state_timeout_s``, and, with ``safety.stop_on_record_loss``, when the recorder
+reports that it cannot write. ``~/arm`` (std_srvs/Trigger) re-arms, with a fresh integral
+state, only from a safe state, and otherwise says why not; ``~/disarm`` stops commanding.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
@@ -40,111 +40,114 @@ from cip_ros.core.safety import (
     ArmingLimits,
     ArmingSupervisor,
     ArmState,
+    check_not_future,
     check_sample_age,
     check_stamp_order,
-    safety_specs,
     Watchdog,
 )
-from cip_ros.nodes.common import (
-    LOOP_PUBLISHER_QOS,
-    LOOP_SUBSCRIBER_QOS,
-    NodeParameters,
-    route_core_logging,
-    spin_nodes,
-    STEADY_CLOCK,
-    ThrottledLog,
-    uses_sim_time,
-)
-from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
-from cip_ros.topics import ARM, COMMAND, DISARM, STATE_ESTIMATE
+from cip_ros.nodes.base import CipNode
+from cip_ros.nodes.diagnostics import NodeStatus
+from cip_ros.nodes.qos import LATCHED_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
+from cip_ros.nodes.spin import spin_nodes
+from cip_ros.topics import ARMED, COMMAND, DIAGNOSTICS, STATE_ESTIMATE
 
+Law = IntegralLqr | IntegralSlidingMode
 GAINS = (('gains.k', [0.0] * 5), ('gains.c', [0.0] * 5))
-SAFETY = safety_specs('safety.fall_angle_rad', 'safety.arm_angle_rad', 'safety.arm_rate_rad_s',
-                      'safety.arm_speed_m_s', 'safety.arm_on_start', 'safety.state_timeout_s',
-                      'safety.soft_limit_m', 'safety.max_input_age_s', 'diagnostics_period_s')
-READ_ONLY = ('sample_rate_hz', 'diagnostics_period_s', 'safety.arm_on_start')
 STALE_CHECK_PERIOD_S = 0.02
-"""How often the wall-clock state watchdog looks (s)."""
+"""How often the real-time state watchdog looks (s)."""
+RECORDER_STATUS = 'recorder: bag'
 
 
-def _limits(config: Config, values: dict[str, Any]) -> ArmingLimits:
-    # The stepper's acceleration limit is the braking deceleration of the rail check.
-    return ArmingLimits.from_values(values, config.stepper.max_acceleration_m_s2)
+class Setup(NamedTuple):
+    """What a configuration of the controller needs, built before it is accepted."""
+
+    law: Law
+    design_key: tuple[Any, ...]
+    gains: dict[str, list[float]]
+    limits: ArmingLimits
 
 
-class ControllerNode(Node):
+class ControllerNode(CipNode):
     """Runs the core controller once per state estimate, while armed."""
 
+    NAME = 'controller'
+    TASK = 'balance'
+
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__('controller', namespace=kwargs.pop('namespace', '/cip'), **kwargs)
-        route_core_logging(self)
-        self.log = ThrottledLog(self)
-        self.params = NodeParameters(self, ('top', 'controller', 'model', 'stepper'), SAFETY,
-                                     check=self._check, on_change=self._reconfigure,
-                                     computed=GAINS, read_only=READ_ONLY)
-        config, values = self.params.config, self.params.values
-        self.controller = self._build(config)
-        self._designed_for = (config.controller, config.model)
-        self.supervisor = ArmingSupervisor(_limits(config, values))
-        self.wall_clock = not uses_sim_time(self)
-        self.monitor = LoopMonitor(self.wall_clock)
-        self.dropped_samples = 0
-        self._arm_on_start = bool(values['safety.arm_on_start'])
-        self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
-        self._state_watchdog = Watchdog(values['safety.state_timeout_s'])
+        super().__init__(**kwargs)
         self._last_state: PlantState | None = None
-        self._last_state_stamp_ns = -1
         self._last_command = 0.0
+        self.law: Law | None = None
+        self.params = self.declare_config(self._prepare, self._apply, computed=GAINS)
+        config, setup = self.params.config, self.params.prepared
+        self.supervisor = ArmingSupervisor(setup.limits)
+        self.dropped_samples = 0
+        self._arm_on_start = config.safety.arm_on_start
+        self._state_watchdog = Watchdog(config.safety.state_timeout_s)
+        self._last_state_stamp_ns = -1
         self._last_command_stamp_ns = -1
         self._last_msg: AccelStamped | None = None
+        self._timing(config)
         self.pub = self.create_publisher(AccelStamped, COMMAND.name, LOOP_PUBLISHER_QOS)
-        self.create_subscription(JointState, STATE_ESTIMATE.name, self._on_state,
-                                 LOOP_SUBSCRIBER_QOS)
-        self.create_service(Trigger, ARM.name, self._on_arm)
-        self.create_service(Trigger, DISARM.name, self._on_disarm)
-        self.diagnostics = NodeDiagnostics(self, values['diagnostics_period_s'], self.monitor,
-                                           self._health)
-        self._last_check_ns = time.monotonic_ns()
-        if self.wall_clock:
-            self.create_timer(STALE_CHECK_PERIOD_S, self._check_stale, clock=STEADY_CLOCK)
+        self.armed_pub = self.create_publisher(Bool, ARMED.name, LATCHED_QOS)
+        self.subscribe(JointState, STATE_ESTIMATE.name, self._on_state, LOOP_SUBSCRIBER_QOS)
+        self.serve(Trigger, '~/arm', self._on_arm)
+        self.serve(Trigger, '~/disarm', self._on_disarm)
+        if config.safety.stop_on_record_loss:
+            self.subscribe(DiagnosticArray, DIAGNOSTICS.name, self._on_diagnostics, 10)
+        self.start_diagnostics(config.diagnostics_period_s)
+        self._last_look_ns = time.monotonic_ns()
+        if self.realtime:
+            self.every(STALE_CHECK_PERIOD_S, self._look_for_stale_state)
+        self._apply(config, setup)
+        self.armed_pub.publish(conv.armed_to_msg(False))
 
-    @staticmethod
-    def _check(config: Config, values: dict[str, Any]) -> None:
-        # Designs both: the sliding surface needs the LQR gain, and a switch of
-        # controller_type must not meet an undesignable law.
-        tuning = config.controller
+    # Parameters ----------------------------------------------------------------------
+    def _prepare(self, config: Config) -> Setup:
+        """Design, bumpless transfer and limits of a configuration; raises to reject it."""
+        key = (config.controller, config.model, config.dt_s)
+        limits = ArmingLimits.from_config(config.safety, config.stepper.max_acceleration_m_s2)
+        if self.law is not None and key == self.params.prepared.design_key:
+            return self.params.prepared._replace(limits=limits)
         try:
-            design_sliding_surface(config.model, tuning)
+            # Both designs: the sliding surface needs the LQR gain, and a later switch of
+            # controller_type must not meet an undesignable law.
+            surface = design_sliding_surface(config.model, config.controller)
         except DesignError as err:
-            raise DesignError(f'no design for q_diag = {list(tuning.q_diag)}, r = {tuning.r} '
-                              f'with this model.*: {err}') from err
-        _limits(config, values)
+            raise DesignError(f'no design for q_diag = {list(config.controller.q_diag)}, '
+                              f'r = {config.controller.r} with this model.*: {err}') from err
+        law = make_controller(config.controller.controller_type, config.model,
+                              config.controller, config.dt_s)
+        state = self._last_state
+        if self.law is not None and state is not None:
+            law.align_integral(state, self._last_command)
+            u = law.output(state, law.integral_m_s)
+            if not (math.isfinite(law.integral_m_s) and math.isfinite(u)):
+                raise DesignError(f'the bumpless transfer to this design gives an integral '
+                                  f'state of {law.integral_m_s!r} m s and u = {u!r} m/s^2')
+        gains = {'gains.k': [float(v) for v in surface.lqr.k],
+                 'gains.c': [float(v) for v in surface.c]}
+        return Setup(law, key, gains, limits)
 
-    def _build(self, config: Config) -> IntegralLqr | IntegralSlidingMode:
-        controller = make_controller(config.controller.controller_type, config.model,
-                                     config.controller, config.dt_s)
-        surface = design_sliding_surface(config.model, config.controller)
-        self.params.publish_computed({'gains.k': [float(v) for v in surface.lqr.k],
-                                      'gains.c': [float(v) for v in surface.c]})
+    def _apply(self, config: Config, setup: Setup) -> None:
+        self.supervisor.set_limits(setup.limits)
+        self._timing(config)
+        last = self._state_watchdog.last_ns
+        self._state_watchdog = Watchdog(config.safety.state_timeout_s)
+        self._state_watchdog.last_ns = last
+        if setup.law is self.law:
+            return
+        self.law = setup.law
+        self.params.publish_computed(setup.gains)
         self.get_logger().info(
             f'{config.controller.controller_type} designed: k = '
-            f'{[round(float(v), 4) for v in surface.lqr.k]}, c = '
-            f'{[round(float(v), 4) for v in surface.c]}, alpha = {config.controller.alpha}')
-        return controller
+            f'{[round(v, 4) for v in setup.gains["gains.k"]]}, c = '
+            f'{[round(v, 4) for v in setup.gains["gains.c"]]}, alpha = '
+            f'{config.controller.alpha}')
 
-    def _reconfigure(self, config: Config, values: dict[str, Any]) -> None:
-        self.supervisor.set_limits(_limits(config, values))
-        self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
-        last = self._state_watchdog.last_ns
-        self._state_watchdog = Watchdog(values['safety.state_timeout_s'])
-        self._state_watchdog.last_ns = last
-        if (config.controller, config.model) == self._designed_for:
-            return
-        controller = self._build(config)
-        if self._last_state is not None:
-            controller.align_integral(self._last_state, self._last_command)
-        self.controller = controller
-        self._designed_for = (config.controller, config.model)
+    def _timing(self, config: Config) -> None:
+        self._max_age_ns = int(round(config.safety.max_input_age_s * 1e9))
+        self._max_future_ns = int(round(config.safety.max_future_s * 1e9))
 
     # Per sample ----------------------------------------------------------------------
     def _on_state(self, msg: JointState) -> None:
@@ -152,8 +155,7 @@ class ControllerNode(Node):
         try:
             state = conv.msg_to_state(msg)
             check_stamp_order(stamp_ns, self._last_state_stamp_ns)
-            if self.wall_clock:
-                check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
+            self._check_time(stamp_ns)
         except MessageError as err:
             self.log.reject('state estimate', err)
             return
@@ -162,7 +164,7 @@ class ControllerNode(Node):
             if supervisor.armed and self._last_msg is not None:
                 self.pub.publish(self._last_msg)  # a resent sample: repeat, do not re-integrate
             return
-        if self.wall_clock:
+        if self.realtime:
             self._state_watchdog.feed(time.monotonic_ns())
         self._last_state = state
         self._last_state_stamp_ns = stamp_ns
@@ -173,13 +175,13 @@ class ControllerNode(Node):
                 self.dropped_samples += 1
                 return
         if not supervisor.check(state):
-            self._on_trip()
+            self._tripped()
             return
-        command = self.controller.step(state)
-        u = command.acceleration_m_s2
+        assert self.law is not None
+        u = self.law.step(state).acceleration_m_s2
         if not math.isfinite(u):
             supervisor.trip(f'controller output {u!r} m/s^2 is not finite')
-            self._on_trip()
+            self._tripped()
             return
         self._last_command = u
         self._last_command_stamp_ns = stamp_ns
@@ -187,52 +189,91 @@ class ControllerNode(Node):
         self.pub.publish(self._last_msg)
         self.monitor.output(stamp_ns)
 
+    def _check_time(self, stamp_ns: int) -> None:
+        if self.realtime:
+            now = time.time_ns()
+            check_sample_age(stamp_ns, now, self._max_age_ns)
+            check_not_future(stamp_ns, now, self._max_future_ns)
+        else:
+            check_not_future(stamp_ns, self.get_clock().now().nanoseconds, self._max_future_ns)
+
     # Arming --------------------------------------------------------------------------
     def _arm_on_first_state(self, state: PlantState) -> None:
         self._arm_on_start = False
         ok, message = self.supervisor.arm(state, 0.0)
         if ok:
             self.get_logger().info('armed on the first state estimate')
+            self._arm_state_changed()
         else:
             self.supervisor.reason = f'not armed on start: {message}'
             self.get_logger().warning(f'not armed on start ({message}); arm through '
-                                      f'{self.resolve_service_name(ARM.name)}')
-        self.diagnostics.publish()
+                                      f'{self.resolve_service_name("~/arm")}')
+            self._publish_status()
 
-    def _on_trip(self) -> None:
+    def _tripped(self) -> None:
         self.get_logger().error(f'tripped: {self.supervisor.reason}; no commands until '
-                                f're-armed through {self.resolve_service_name(ARM.name)}')
-        self.diagnostics.publish()
+                                f're-armed through {self.resolve_service_name("~/arm")}')
+        self._arm_state_changed()
+
+    def _arm_state_changed(self) -> None:
+        self.armed_pub.publish(conv.armed_to_msg(self.supervisor.armed))
+        self._publish_status()
+
+    def _publish_status(self) -> None:
+        if self.diagnostics is not None:
+            self.diagnostics.publish()
+
+    def enter_safe_state(self, reason: str) -> None:
+        """A fault trips the controller: no commands until re-armed."""
+        self.supervisor.trip(reason)
+        self._arm_state_changed()
 
     def _state_age_s(self) -> float:
         if self._last_state is None:
             return math.inf
-        if not self.wall_clock:
+        if not self.realtime:
             return 0.0  # lock-step: the loop waits, the newest state is current
         return self._state_watchdog.age_s(time.monotonic_ns())
 
-    def _check_stale(self) -> None:
+    def _look_for_stale_state(self) -> None:
         now = time.monotonic_ns()
-        stalled = now - self._last_check_ns > 2 * int(STALE_CHECK_PERIOD_S * 1e9)
-        self._last_check_ns = now
-        if stalled:
+        late = now - self._last_look_ns > 2 * int(STALE_CHECK_PERIOD_S * 1e9)
+        self._last_look_ns = now
+        if late:
             return  # this process did not run: states queued meanwhile come first
         supervisor = self.supervisor
         if supervisor.armed and not supervisor.check_fresh(self._state_age_s()):
-            self._on_trip()
+            self._tripped()
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        try:
+            reports = conv.msg_to_health(msg)
+        except MessageError as err:
+            self.log.reject('diagnostics', err)
+            return
+        for report in reports:
+            if report.name == RECORDER_STATUS and report.level is Health.ERROR and \
+                    self.supervisor.armed:
+                self.supervisor.trip(f'the recorder cannot write ({report.message}) and '
+                                     f'safety.stop_on_record_loss is true')
+                self._tripped()
 
     def _on_arm(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         supervisor = self.supervisor
         was_armed = supervisor.armed
+        if self.fault is not None:
+            return conv.fill_trigger(response, False, f'cannot arm: the node has a fault: '
+                                                      f'{self.fault}')
         ok, message = supervisor.arm(self._last_state, self._state_age_s())
         if ok and not was_armed:
             config = self.params.config
             # A fresh integral state, as at start.
-            self.controller = make_controller(config.controller.controller_type, config.model,
-                                              config.controller, config.dt_s)
+            self.law = make_controller(config.controller.controller_type, config.model,
+                                       config.controller, config.dt_s)
+            self.params.prepared = self.params.prepared._replace(law=self.law)
             self._last_command_stamp_ns = -1
             self.get_logger().info('armed on request')
-            self.diagnostics.publish()
+            self._arm_state_changed()
         elif not ok:
             self.get_logger().warning(f'arm request refused: {message}')
         return conv.fill_trigger(response, ok, message)
@@ -246,11 +287,12 @@ class ControllerNode(Node):
         supervisor.disarm('disarmed on request')
         if was_armed:
             self.get_logger().warning('disarmed on request: no commands until re-armed')
-            self.diagnostics.publish()
+            self._arm_state_changed()
         return conv.fill_trigger(response, True, 'disarmed')
 
     # Diagnostics ---------------------------------------------------------------------
-    def _health(self) -> NodeStatus:
+    def health(self) -> NodeStatus:
+        """Armed OK, disarmed WARN, tripped ERROR, with the reason."""
         supervisor = self.supervisor
         level = {ArmState.ARMED: Health.OK, ArmState.DISARMED: Health.WARN,
                  ArmState.TRIPPED: Health.ERROR}[supervisor.state]
@@ -260,9 +302,8 @@ class ControllerNode(Node):
         return level, message, [
             ('armed', supervisor.armed), ('state', supervisor.state.value),
             ('reason', supervisor.reason), ('trips', supervisor.trips),
-            ('arms', supervisor.arms), ('rejected_messages', self.log.rejected),
-            ('dropped_samples', self.dropped_samples),
-            ('state_age_ms', age * 1e3 if self.wall_clock else 'n/a'),
+            ('arms', supervisor.arms), ('dropped_samples', self.dropped_samples),
+            ('state_age_ms', age * 1e3 if self.realtime else 'n/a'),
             ('controller_type', self.params.config.controller.controller_type)]
 
 

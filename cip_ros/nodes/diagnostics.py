@@ -1,17 +1,23 @@
 """The /diagnostics status of a cip_ros node: loop counters, latency, one slow timer.
 
-Per sample a node only counts (``LoopMonitor.output``: one addition, plus one clock
-read on a wall clock); everything else happens in the status timer, every
+Per sample a node only counts (``LoopMonitor.output``: an addition and a clock read, plus
+one on the wall clock in real time); everything else happens in the status timer, every
 ``diagnostics_period_s`` (1 s by default) and at once when the node's safety state
-changes (a trip, a watchdog stop). Each status carries, besides the node's own keys:
+changes (a trip, a watchdog stop, a fault). Statuses are named ``<node>: <task>`` as
+diagnostic_updater names them, with a ``hardware_id`` (``none`` for pure software). Each
+carries, besides the node's own keys:
 
 ``loop_rate_hz``
     Outputs per second over the last period (steady clock).
 ``latency_median_ms``, ``latency_max_ms``
-    Wall-clock time from the input's stamp (the encoder sample) to the output, over
-    the last period; ``n/a`` under use_sim_time, where stamps are simulated time.
+    Wall-clock time from the input's stamp (the encoder sample) to the output, over the
+    last period; ``n/a`` in lock-step, where stamps are simulated time.
+``input_age_ms``
+    Time since the node's last output (steady clock); a node whose input has stopped
+    turns WARN after ``safety.max_input_age_s`` (0.1 s by default) and STALE after a
+    whole period.
 ``period_s``
-    Length of the window the two above cover.
+    Length of the window the figures above cover.
 """
 
 from __future__ import annotations
@@ -22,15 +28,13 @@ import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock
 from rclpy.node import Node
 
 from cip_ros import conversions as conv
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.stats import percentile
-from cip_ros.nodes.common import STEADY_CLOCK
 from cip_ros.topics import DIAGNOSTICS
-
-HARDWARE_ID = 'cip_ros'
 
 NodeStatus = tuple[Health, str, Sequence[tuple[str, Any]]]
 """What a node reports: level, one-line summary, its own key-value pairs."""
@@ -51,6 +55,7 @@ class LoopMonitor:
     def __init__(self, wall_clock: bool) -> None:
         self.wall_clock = wall_clock
         self.outputs = 0
+        self.last_output_ns: int | None = None
         self._latencies_ns: list[int] = []
         self._window_outputs = 0
         self._window_start_ns = time.monotonic_ns()
@@ -58,8 +63,14 @@ class LoopMonitor:
     def output(self, stamp_ns: int) -> None:
         """One output derived from the input stamped ``stamp_ns``."""
         self.outputs += 1
+        self.last_output_ns = time.monotonic_ns()
         if self.wall_clock:
             self._latencies_ns.append(time.time_ns() - stamp_ns)
+
+    def input_age_s(self) -> float:
+        """Time since the last output (s, steady clock); infinite before the first."""
+        last = self.last_output_ns
+        return math.inf if last is None else (time.monotonic_ns() - last) * 1e-9
 
     def window(self) -> list[tuple[str, Any]]:
         """Rate and latency since the last call, then start a new window."""
@@ -74,12 +85,24 @@ class LoopMonitor:
             median: Any = 'n/a'
             worst: Any = 'n/a'
         elif latencies:
-            median = percentile([v * 1e-6 for v in latencies], 50.0)
+            median = percentile(latencies, 50.0) * 1e-6
             worst = max(latencies) * 1e-6
         else:
             median = worst = math.nan
+        age = self.input_age_s()
         return [('loop_rate_hz', rate), ('latency_median_ms', median),
-                ('latency_max_ms', worst), ('period_s', period_s)]
+                ('latency_max_ms', worst), ('input_age_ms', age * 1e3 if math.isfinite(age)
+                                            else 'inf'), ('period_s', period_s)]
+
+
+def input_health(monitor: LoopMonitor, warn_after_s: float, stale_after_s: float,
+                 what: str) -> NodeStatus | None:
+    """WARN or STALE when a node's input stopped; None while it flows (or never came)."""
+    age = monitor.input_age_s()
+    if not math.isfinite(age) or age <= warn_after_s:
+        return None
+    level = Health.STALE if age > stale_after_s else Health.WARN
+    return level, f'no {what} for {age:.3f} s', ()
 
 
 class NodeDiagnostics:
@@ -88,29 +111,36 @@ class NodeDiagnostics:
     Parameters
     ----------
     node : Node
+    task : str
+        What the node does, the second half of the status name ``<node>: <task>``.
+    hardware_id : str
+        The device the status is about (``none`` for pure software).
     period_s : float
         Status period (s, steady clock).
     monitor : LoopMonitor
         The node's output counter.
     collect : callable
         Returns the node's (level, message, own key-value pairs).
+    clock : Clock
+        The steady clock of the status timer.
     """
 
-    def __init__(self, node: Node, period_s: float, monitor: LoopMonitor,
-                 collect: Callable[[], NodeStatus]) -> None:
+    def __init__(self, node: Node, task: str, hardware_id: str, period_s: float,
+                 monitor: LoopMonitor, collect: Callable[[], NodeStatus], clock: Clock) -> None:
         self._node = node
-        self._name = node.get_fully_qualified_name()
+        self.name = f'{node.get_name()}: {task}'
+        self.hardware_id = hardware_id
         self._monitor = monitor
         self._collect = collect
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS.name, 10)
-        self._timer = node.create_timer(period_s, self.publish, clock=STEADY_CLOCK)
+        self.timer = node.create_timer(period_s, self.publish, clock=clock)
         self.last: HealthReport | None = None
 
     def report(self) -> HealthReport:
         """The node's status now (starts a new rate and latency window)."""
         level, message, own = self._collect()
         values = [*self._monitor.window(), *own]
-        return HealthReport(self._name, level, message, HARDWARE_ID,
+        return HealthReport(self.name, level, message, self.hardware_id,
                             tuple((k, format_value(v)) for k, v in values))
 
     def publish(self) -> None:

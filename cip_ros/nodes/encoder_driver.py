@@ -1,17 +1,23 @@
-"""encoder_driver: raw encoder counts to joint positions in metres and radians.
+"""encoder_driver: raw encoder counts to calibrated joint positions in metres and radians.
 
-Samples with non-finite or fractional counts, wrong names or lengths, stamps older
-than the last sample, or (wall clock only) stamps older than
-``safety.max_input_age_s`` are rejected and counted; nothing goes out for them.
+The counts come from ``encoder.source`` (``topic``: ``encoder/counts`` from plant_sim or
+rig_bridge, or a plugin). The calibration of ``encoder.*`` (zero counts, signs; see
+cip_ros.core.sensors.Encoders) is applied here, the one place that turns counts into
+positions, so a pendulum encoder zeroed while hanging reads upright as 0.
+
+Samples with non-finite or fractional counts, wrong names or lengths, stamps older than
+the last sample or ahead of the newest known time, or (real time) stamps older than
+``safety.max_input_age_s`` are rejected and counted; nothing goes out for them. The
+status turns WARN when no counts have come for ``safety.max_input_age_s``, STALE after a
+whole diagnostics period.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 from builtin_interfaces.msg import Time
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from cip_ros import conversions as conv
@@ -19,58 +25,62 @@ from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.records import EncoderCounts
-from cip_ros.core.safety import check_sample_age, check_stamp_order, safety_specs
+from cip_ros.core.safety import check_not_future, check_sample_age, check_stamp_order
 from cip_ros.core.sensors import Encoders
-from cip_ros.nodes.common import (
-    LOOP_PUBLISHER_QOS,
-    NodeParameters,
-    route_core_logging,
-    spec,
-    spin_nodes,
-    ThrottledLog,
-    uses_sim_time,
-)
-from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
+from cip_ros.nodes.base import CipNode
+from cip_ros.nodes.diagnostics import input_health, NodeStatus
 from cip_ros.nodes.encoder_sources import open_source
+from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS
+from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import JOINT_POSITIONS
 
-LOCAL = [spec('source', 'topic', '', 'where the raw counts come from: topic (the '
-              'simulation or a bridge), or a plugin of the cip_ros.encoder_sources group'),
-         *safety_specs('safety.max_input_age_s', 'diagnostics_period_s')]
-READ_ONLY = ('encoder.cart_counts_per_m', 'encoder.pendulum_counts_per_rev', 'source',
-             'diagnostics_period_s')
+
+class Setup(NamedTuple):
+    """What a configuration of the encoder driver needs, built before it is accepted."""
+
+    encoders: Encoders
+    max_age_ns: int
+    max_future_ns: int
 
 
-class EncoderDriver(Node):
+class EncoderDriver(CipNode):
     """Converts each raw sample and republishes it with the sample's stamp."""
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__('encoder_driver', namespace=kwargs.pop('namespace', '/cip'), **kwargs)
-        route_core_logging(self)
-        self.log = ThrottledLog(self)
-        self.params = NodeParameters(self, ('encoder',), LOCAL, on_change=self._reconfigure,
-                                     read_only=READ_ONLY)
-        values = self.params.values
-        self.encoders = Encoders(self.params.config.encoder)
-        self.wall_clock = not uses_sim_time(self)
-        self.monitor = LoopMonitor(self.wall_clock)
-        self._last_stamp_ns = -1
-        self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
-        self._msg: JointState | None = None
-        self.pub = self.create_publisher(JointState, JOINT_POSITIONS.name, LOOP_PUBLISHER_QOS)
-        self.diagnostics = NodeDiagnostics(self, values['diagnostics_period_s'], self.monitor,
-                                           self._health)
-        self.source = open_source(values['source'], self, self._on_counts, self._on_reject)
+    NAME = 'encoder_driver'
+    TASK = 'encoders'
 
-    def _reconfigure(self, config: Config, values: dict[str, Any]) -> None:
-        self._max_age_ns = int(round(values['safety.max_input_age_s'] * 1e9))
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.params = self.declare_config(self._prepare, self._apply)
+        self._last_stamp_ns = -1
+        self._msg: JointState | None = None
+        self._apply(self.params.config, self.params.prepared)
+        self.pub = self.create_publisher(JointState, JOINT_POSITIONS.name, LOOP_PUBLISHER_QOS)
+        self.start_diagnostics(self.params.config.diagnostics_period_s)
+        self.source = open_source(self.params.config.encoder.source, self, self._on_counts,
+                                  self._on_reject)
+
+    @staticmethod
+    def _prepare(config: Config) -> Setup:
+        return Setup(Encoders(config.encoder), int(round(config.safety.max_input_age_s * 1e9)),
+                     int(round(config.safety.max_future_s * 1e9)))
+
+    def _apply(self, config: Config, setup: Setup) -> None:
+        self.encoders, self._max_age_ns, self._max_future_ns = setup
 
     def _on_counts(self, stamp: Time, counts: EncoderCounts) -> None:
+        if self.fault is not None:
+            return
         stamp_ns = conv.stamp_to_ns(stamp)
         try:
             check_stamp_order(stamp_ns, self._last_stamp_ns)
-            if self.wall_clock:
-                check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
+            if self.realtime:
+                now = time.time_ns()
+                check_sample_age(stamp_ns, now, self._max_age_ns)
+                check_not_future(stamp_ns, now, self._max_future_ns)
+            else:
+                check_not_future(stamp_ns, self.get_clock().now().nanoseconds,
+                                 self._max_future_ns)
             positions = self.encoders.to_positions(counts)
         except MessageError as err:
             self._on_reject(err)
@@ -83,11 +93,18 @@ class EncoderDriver(Node):
     def _on_reject(self, err: MessageError) -> None:
         self.log.reject('encoder sample', err)
 
-    def _health(self) -> NodeStatus:
-        message = 'converting' if self._last_stamp_ns >= 0 else 'waiting for the first sample'
-        return Health.OK, message, [('source', self.params.values['source']),
-                                    ('rejected_messages', self.log.rejected),
-                                    ('dropped_samples', 0)]
+    def health(self) -> NodeStatus:
+        """OK while converting; WARN or STALE when the counts stop."""
+        config = self.params.config
+        stopped = input_health(self.monitor, config.safety.max_input_age_s,
+                               config.diagnostics_period_s, 'encoder sample')
+        if self._last_stamp_ns < 0:
+            level, message = Health.OK, 'waiting for the first sample'
+        elif stopped is not None:
+            level, message = stopped[0], stopped[1]
+        else:
+            level, message = Health.OK, 'converting'
+        return level, message, [('source', config.encoder.source), ('dropped_samples', 0)]
 
 
 def main(args: list[str] | None = None) -> int:

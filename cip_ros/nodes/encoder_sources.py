@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState
 from cip_ros import conversions as conv
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import EncoderCounts
-from cip_ros.nodes.common import LOOP_SUBSCRIBER_QOS
+from cip_ros.nodes.qos import LOOP_SUBSCRIBER_QOS
 from cip_ros.topics import ENCODER_COUNTS
 
 CountsCallback = Callable[[Time, EncoderCounts], None]
@@ -47,8 +47,13 @@ class TopicEncoderSource:
         self._node = node
         self._on_counts = on_counts
         self._on_reject = on_reject
-        self._sub = node.create_subscription(JointState, ENCODER_COUNTS.name, self._on_msg,
-                                             LOOP_SUBSCRIBER_QOS)
+        subscribe = getattr(node, 'subscribe', None)  # a CipNode guards the callback
+        if subscribe is not None:
+            self._sub = subscribe(JointState, ENCODER_COUNTS.name, self._on_msg,
+                                  LOOP_SUBSCRIBER_QOS)
+        else:
+            self._sub = node.create_subscription(JointState, ENCODER_COUNTS.name, self._on_msg,
+                                                 LOOP_SUBSCRIBER_QOS)
 
     def _on_msg(self, msg: JointState) -> None:
         try:
@@ -74,6 +79,6 @@ def open_source(name: str, node: Node, on_counts: CountsCallback,
     plugins = {ep.name: ep for ep in entry_points(group='cip_ros.encoder_sources')}
     if name not in plugins:
         known = ', '.join([*BUILTIN_SOURCES, *plugins])
-        raise ConfigError(f'encoder source = {name!r} is not available; known: {known}')
+        raise ConfigError(f'encoder.source = {name!r} is not available; known: {known}')
     source: EncoderSource = plugins[name].load()(node, on_counts, on_reject)
     return source

@@ -1,26 +1,27 @@
-"""recorder: every loop topic and the ground truth into a rosbag2 bag (MCAP or sqlite3).
+"""recorder: every loop topic, the ground truth and /clock into a rosbag2 bag.
 
-Raw subscriptions hand the CDR bytes straight to the BagWriter, so recording costs
-no deserialisation. The bag is closed in ``finally`` (complete on SIGINT/SIGTERM);
-chunks or transactions are closed every ``flush_period_s``, bounding the loss after
-a SIGKILL (the ``repair`` command makes the rest readable).
+Raw subscriptions hand the CDR bytes straight to the BagWriter (MCAP or sqlite3), so
+recording costs no deserialisation. Each message is logged with the time of the data's
+clock: simulated time in lock-step (the recorder then follows /clock, which it records
+too, so ``ros2 bag play --clock`` replays the run in its own time), the wall clock in real
+time. The bag is closed in ``destroy_node`` (complete on SIGINT/SIGTERM); chunks or
+transactions are closed every ``recorder.flush_period_s``, bounding the loss after a
+SIGKILL (``repair`` makes the rest readable).
 
-The recorder subscribes to ``encoder/counts`` last, once its other subscriptions
-have matched their publishers: a plant waiting for two subscribers of its counts
-(the encoder driver and the recorder) therefore starts only when every recorded
-topic is connected, and the first sample is in the bag. Matching is seen from the
-recorder's side only; a publisher in another process may discover the recorder's
-subscription some ms later. The loop publishers are therefore TRANSIENT_LOCAL with
-1000 samples of history, and the recorder asks for that history: whatever it missed
-while the match completed arrives then. A volatile publisher on a loop topic (e.g.
-``ros2 topic pub`` without ``--qos-durability transient_local``) does not match such a
-subscription (rclpy logs the incompatible QoS); ``durability:=volatile`` records it,
-at the price of that start-up gap.
+The recorder subscribes to ``encoder/counts`` last, once its other subscriptions have
+matched their publishers: a plant waiting for two subscribers of its counts (the encoder
+driver and the recorder) starts only when every recorded topic is connected. The loop
+publishers are TRANSIENT_LOCAL with 1000 samples of history and the recorder asks for
+that history, so what it missed while a match completed arrives then.
+
+A bag that can no longer be written (a full disk, an I/O error) ends the recording, not
+the loop: the recorder stops writing, reports ERROR on /diagnostics and closes what it
+has; with ``safety.stop_on_record_loss`` the controller then stops the cart.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 import json
 from pathlib import Path
 import time
@@ -28,26 +29,23 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.subscription import Subscription
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from cip_ros.bags import BagWriter, qos_profile_yaml
+from cip_ros.bags.errors import BagError
 from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError
-from cip_ros.nodes.common import (
-    DIAGNOSTICS_RECORDER_QOS,
-    LOOP_PUBLISHER_QOS,
-    NodeParameters,
-    RECORDER_QOS,
-    route_core_logging,
-    spec,
-    spin_nodes,
-    STEADY_CLOCK,
-)
+from cip_ros.core.health import Health
+from cip_ros.nodes.base import CipNode
+from cip_ros.nodes.diagnostics import NodeStatus
+from cip_ros.nodes.qos import DIAGNOSTICS_RECORDER_QOS, LOOP_PUBLISHER_QOS, RECORDER_QOS
+from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import (
     ACCEL_STAMPED,
+    CLOCK,
     DIAGNOSTIC_ARRAY,
     ENCODER_COUNTS,
     JOINT_STATE,
@@ -55,112 +53,160 @@ from cip_ros.topics import (
 )
 
 MESSAGE_CLASSES: dict[str, type] = {JOINT_STATE: JointState, ACCEL_STAMPED: AccelStamped,
-                                    DIAGNOSTIC_ARRAY: DiagnosticArray}
-
-LOCAL = [
-    spec('bag_path', '', '', 'bag folder to create ("" = bags/cip_<date>_<time>); it must '
-         'not exist'),
-    spec('storage', 'mcap', '', 'rosbag2 storage plugin', choices=('mcap', 'sqlite3')),
-    spec('flush_period_s', 0.25, 's', 'close an MCAP chunk / commit a transaction this '
-         'often; bounds the loss after a SIGKILL', low=0.01, high=10.0),
-    spec('metadata_json', '{}', '', 'run description stored in the bag (JSON object: '
-         'controller_type, alpha, scenario, mode, ...)'),
-    spec('record_diagnostics', True, '', 'also record /diagnostics'),
-    spec('durability', 'transient_local', '', 'durability of the loop-topic subscriptions: '
-         'transient_local also gets the samples published before the match completed, '
-         'but matches only transient-local publishers (all cip_ros nodes); volatile '
-         'matches any publisher', choices=('transient_local', 'volatile')),
-    spec('match_timeout_s', 10.0, 's', 'how long to wait for every recorded topic to have '
-         'a publisher before recording encoder/counts anyway', low=0.0),
-]
+                                    DIAGNOSTIC_ARRAY: DiagnosticArray, CLOCK: Clock}
+GATE_PERIOD_S = 0.005
+FLUSH_TIMER_S = 0.1
 
 
-def _metadata(text: str) -> dict[str, Any]:
+def run_metadata(text: str) -> dict[str, Any]:
+    """The run description of ``recorder.metadata_json``; ConfigError if it is no object."""
     try:
         value = json.loads(text)
     except json.JSONDecodeError as err:
-        raise ConfigError(f'metadata_json = {text!r} is not JSON: {err}') from err
+        raise ConfigError(f'recorder.metadata_json = {text!r} is not JSON: {err}') from err
     if not isinstance(value, Mapping):
-        raise ConfigError(f'metadata_json = {text!r} must be a JSON object')
+        raise ConfigError(f'recorder.metadata_json = {text!r} must be a JSON object')
     return dict(value)
 
 
-class Recorder(Node):
+class Recorder(CipNode):
     """Records the graph's topics while it runs."""
 
+    NAME = 'recorder'
+    TASK = 'bag'
+
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__('recorder', namespace=kwargs.pop('namespace', '/cip'), **kwargs)
-        route_core_logging(self)
+        super().__init__(**kwargs)
         # Read once at start (the bag is open by then): none can change on a running recorder.
-        self.params = NodeParameters(self, (), LOCAL, check=self._check, read_only=True)
-        values = self.params.values
-        path = values['bag_path'] or time.strftime('bags/cip_%Y%m%d_%H%M%S')
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        self.bag = BagWriter(path, storage=values['storage'],
-                             flush_period_s=values['flush_period_s'])
+        self.params = self.declare_config(self._prepare, fixed=True)
+        config = self.params.config.recorder
+        self.sim_time = not self.realtime
+        self.failed: str | None = None
+        self.dropped_messages = 0
+        path = Path(config.bag_path or time.strftime('bags/cip_%Y%m%d_%H%M%S'))
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise BagError(f'cannot create the folder of bag {path}: {err}') from err
+        self.bag = BagWriter(path, storage=config.storage, flush_period_s=config.flush_period_s)
         self.bag.open()
-        self.bag.set_metadata(_metadata(values['metadata_json']))
-        qos = qos_profile_yaml(
-            reliability=LOOP_PUBLISHER_QOS.reliability.name.lower(),
-            durability=LOOP_PUBLISHER_QOS.durability.name.lower(),
-            depth=LOOP_PUBLISHER_QOS.depth)
-        self._loop_qos = RECORDER_QOS if values['durability'] == 'transient_local' else (
+        metadata = {**self.params.prepared, 'time_base': 'sim' if self.sim_time else 'wall'}
+        self.bag.set_metadata(metadata)
+        self._log_time: Callable[[], int] = (
+            (lambda: self.get_clock().now().nanoseconds) if self.sim_time else time.time_ns)
+        self._loop_qos = RECORDER_QOS if config.durability == 'transient_local' else (
             QoSProfile(reliability=RECORDER_QOS.reliability, history=RECORDER_QOS.history,
                        depth=RECORDER_QOS.depth, durability=DurabilityPolicy.VOLATILE))
-        topics = [(self.resolve_topic_name(t.name), t.msgtype) for t in LOOP_TOPICS]
-        if values['record_diagnostics']:
-            topics.append(('/diagnostics', DIAGNOSTIC_ARRAY))
+        topics = self._register_topics(config.record_diagnostics)
         gate = self.resolve_topic_name(ENCODER_COUNTS.name)
         self._subs: dict[str, Subscription[Any]] = {}
-        diagnostics_qos = qos_profile_yaml(reliability='reliable', durability='volatile',
-                                           depth=10)
-        for name, msgtype in topics:
-            self.bag.add_topic(name, msgtype,
-                               diagnostics_qos if msgtype == DIAGNOSTIC_ARRAY else qos)
         self._pending = [(n, m) for n, m in topics if n == gate]
         for name, msgtype in topics:
             if name != gate:
                 self._subscribe(name, msgtype)
-        self._waited_since = STEADY_CLOCK.now().nanoseconds
-        self._gate_timer = self.create_timer(0.005, self._open_gate, clock=STEADY_CLOCK)
-        self.create_timer(0.1, self.bag.flush, clock=STEADY_CLOCK)
-        self.get_logger().info(f'recording {len(topics)} topics into {path} '
-                               f'({values["storage"]})')
+        self._waited_since = time.monotonic_ns()
+        self._gate_timer = self.every(GATE_PERIOD_S, self._open_gate)
+        self.every(FLUSH_TIMER_S, self._flush)
+        self.start_diagnostics(self.params.config.diagnostics_period_s)
+        self.get_logger().info(f'recording {len(topics)} topics into {path} ({config.storage}, '
+                               f'{"simulated" if self.sim_time else "wall-clock"} log time)')
 
     @staticmethod
-    def _check(config: Config, values: dict[str, Any]) -> None:
-        _metadata(values['metadata_json'])
+    def _prepare(config: Config) -> dict[str, Any]:
+        return run_metadata(config.recorder.metadata_json)
+
+    def _register_topics(self, diagnostics: bool) -> list[tuple[str, str]]:
+        loop_qos = qos_profile_yaml(reliability=LOOP_PUBLISHER_QOS.reliability.name.lower(),
+                                    durability=LOOP_PUBLISHER_QOS.durability.name.lower(),
+                                    depth=LOOP_PUBLISHER_QOS.depth)
+        volatile = qos_profile_yaml(reliability='reliable', durability='volatile', depth=10)
+        topics = [(self.resolve_topic_name(t.name), t.msgtype) for t in LOOP_TOPICS]
+        extra = [('/clock', CLOCK)] if self.sim_time else []
+        if diagnostics:
+            extra.append(('/diagnostics', DIAGNOSTIC_ARRAY))
+        for name, msgtype in topics:
+            self.bag.add_topic(name, msgtype, loop_qos)
+        for name, msgtype in extra:
+            self.bag.add_topic(name, msgtype, volatile)
+        return [*topics, *extra]
 
     def _subscribe(self, name: str, msgtype: str) -> None:
-        bag = self.bag
+        write = self._writer(name)
+        # /diagnostics and /clock publishers are volatile: a transient-local reader would
+        # not match them.
+        qos: QoSProfile | int = DIAGNOSTICS_RECORDER_QOS if msgtype in (DIAGNOSTIC_ARRAY, CLOCK) \
+            else self._loop_qos
+        self._subs[name] = self.subscribe(MESSAGE_CLASSES[msgtype], name, write, qos, raw=True)
+
+    def _writer(self, name: str) -> Callable[[bytes], None]:
+        bag, log_time = self.bag, self._log_time
 
         def write(data: bytes) -> None:
-            bag.write(name, time.time_ns(), data)
+            if self.failed is not None:
+                self.dropped_messages += 1
+                return
+            try:
+                bag.write(name, log_time(), data)
+            except BagError as err:
+                self._lost(str(err))
+        return write
 
-        # /diagnostics publishers are volatile: a transient-local reader would not match.
-        qos = DIAGNOSTICS_RECORDER_QOS if msgtype == DIAGNOSTIC_ARRAY else self._loop_qos
-        self._subs[name] = self.create_subscription(MESSAGE_CLASSES[msgtype], name, write,
-                                                    qos, raw=True)
+    def _flush(self) -> None:
+        if self.failed is not None:
+            return
+        try:
+            self.bag.flush()
+        except BagError as err:
+            self._lost(str(err))
+
+    def _lost(self, reason: str) -> None:
+        """The bag cannot be written: stop recording; the loop runs on."""
+        self.failed = reason
+        self.get_logger().error(f'recording stopped: {reason}; the bag keeps what was written '
+                                f'before (the loop runs on)')
+        for sub in self._subs.values():
+            self.destroy_subscription(sub)
+        self._subs.clear()
+        if self.diagnostics is not None:
+            self.diagnostics.publish()
+
+    def enter_safe_state(self, reason: str) -> None:
+        """A fault: stop recording."""
+        if self.failed is None:
+            self._lost(reason)
 
     def _open_gate(self) -> None:
         unmatched = [n for n, s in self._subs.items() if s.get_publisher_count() == 0
-                     and n != '/diagnostics']
-        waited = (STEADY_CLOCK.now().nanoseconds - self._waited_since) * 1e-9
-        if unmatched and waited < self.params.values['match_timeout_s']:
+                     and n not in ('/diagnostics', '/clock')]
+        waited = (time.monotonic_ns() - self._waited_since) * 1e-9
+        if unmatched and waited < self.params.config.recorder.match_timeout_s:
             return
         if unmatched:
-            self.get_logger().warning(f'no publisher yet on {", ".join(unmatched)}; '
-                                      f'recording anyway')
+            self.get_logger().warning(f'no publisher yet on {", ".join(unmatched)}; recording '
+                                      f'anyway')
         self._gate_timer.cancel()
-        for name, msgtype in self._pending:
-            self._subscribe(name, msgtype)
+        if self.failed is None:
+            for name, msgtype in self._pending:
+                self._subscribe(name, msgtype)
         self._pending = []
+
+    def health(self) -> NodeStatus:
+        """OK while recording; ERROR once the bag cannot be written."""
+        counts = self.bag.message_counts
+        values = [('bag', str(self.bag.path)), ('messages', sum(counts.values())),
+                  ('dropped_messages', self.dropped_messages)]
+        if self.failed is not None:
+            return Health.ERROR, f'recording stopped: {self.failed}', values
+        return Health.OK, 'recording', values
 
     def destroy_node(self) -> None:
         """Close the bag (metadata.yaml written) before the node goes."""
         try:
             self.bag.close()
             self.get_logger().info(f'bag {self.bag.path} closed: {self.bag.message_counts}')
+        except BagError as err:
+            self.get_logger().error(f'bag {self.bag.path} could not be closed: {err}; '
+                                    f'`repair {self.bag.path}` recovers what was written')
         finally:
             super().destroy_node()
 

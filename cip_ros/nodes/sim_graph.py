@@ -1,71 +1,69 @@
-"""sim_graph: the five loop nodes in one process on one EventsExecutor.
+"""sim_graph: plant_sim and the four loop nodes in one process on one EventsExecutor.
 
-The fast layout for small machines: the same nodes as the separate executables,
-with the same parameters (``--params-file``, ``-p``). Under ``mode: lockstep`` the
-four loop nodes get ``use_sim_time``. The process ends when the plant's scenario
-has run out.
+The fast layout for small machines: the same nodes as the separate executables, from the
+same graph description (cip_ros.graph.description) and parameters (``--params-file``,
+``-p``). The process ends when the plant's scenario has run out (exit code 2 when the
+run failed, e.g. a lock-step loop that stalled).
 
-    sim_graph [--record] --ros-args --params-file config/cip_ros.yaml -p bag_path:=run1
+    sim_graph [--record] --ros-args --params-file config/cip_ros.yaml -p recorder.bag_path:=run1
 
-``--record`` adds the recorder node to the process, and the plant then waits for
-it before the first sample.
+``--record`` adds the recorder node to the process, and the plant then waits for it
+before the first sample.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+import importlib
 import sys
-from typing import Any
 
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
 
-from cip_ros.nodes.common import spin_nodes, STEADY_CLOCK
-from cip_ros.nodes.controller import ControllerNode
-from cip_ros.nodes.encoder_driver import EncoderDriver
+from cip_ros.graph.description import describe, GraphArguments, NodeLaunch
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.recorder import Recorder
-from cip_ros.nodes.state_estimator import StateEstimator
-from cip_ros.nodes.stepper_driver import StepperDriverNode
+from cip_ros.nodes.spin import spin_nodes
 
-LOOP_NODES: tuple[Callable[..., Node], ...] = (EncoderDriver, StateEstimator, ControllerNode,
-                                               StepperDriverNode)
+DRAIN_S = 0.3
+"""How long the graph keeps spinning after the last sample, so the last messages reach
+the recorder (s)."""
 
 
-def graph_factories(extra: Sequence[Callable[[bool], Node]] = (),
-                    plant_overrides: Sequence[Parameter[Any]] = (),
-                    created: list[Node] | None = None) -> list[Callable[[], Node]]:
-    """Factories of plant_sim, the four loop nodes and ``extra`` (given use_sim_time).
+def node_class(launch: NodeLaunch) -> Callable[..., Node]:
+    """The class of one described node."""
+    module, name = launch.node_class.split(':')
+    cls: Callable[..., Node] = getattr(importlib.import_module(module), name)
+    return cls
 
-    Each node is appended to ``created`` (when given) as it is made, in this order,
-    so a caller can reach the running nodes (``created[0]`` is the plant).
+
+def compose(args: GraphArguments, extra: Sequence[Callable[[], Node]] = (),
+            created: list[Node] | None = None) -> list[Callable[[], Node]]:
+    """Factories of the described nodes, then ``extra``, for one process.
+
+    Each node is appended to ``created`` (when given) as it is made, in this order, so a
+    caller can reach the running nodes (``created[0]`` is the stand-in for the rig).
     """
     nodes = created if created is not None else []
 
-    def keep(node: Node) -> Node:
-        nodes.append(node)
-        return node
+    def factory(launch: NodeLaunch) -> Callable[[], Node]:
+        cls = node_class(launch)
+        overrides = [Parameter(k, value=v) for k, v in launch.parameters.items()]
 
-    def sim_time() -> bool:
-        plant = nodes[0]
-        assert isinstance(plant, PlantSim)
-        return plant.mode == 'lockstep'
+        def make() -> Node:
+            node = cls(parameter_overrides=overrides)
+            nodes.append(node)
+            return node
+        return make
 
-    def loop_node(cls: Callable[..., Node]) -> Callable[[], Node]:
-        return lambda: keep(cls(parameter_overrides=[Parameter('use_sim_time',
-                                                               value=sim_time())]))
+    def keep(make: Callable[[], Node]) -> Callable[[], Node]:
+        def made() -> Node:
+            node = make()
+            nodes.append(node)
+            return node
+        return made
 
-    def extra_node(make: Callable[[bool], Node]) -> Callable[[], Node]:
-        return lambda: keep(make(sim_time()))
-
-    return [lambda: keep(PlantSim(parameter_overrides=list(plant_overrides))),
-            *(loop_node(c) for c in LOOP_NODES), *(extra_node(e) for e in extra)]
-
-
-DRAIN_S = 0.3
-"""How long the graph keeps spinning after the last sample, so the last messages
-reach the recorder (s)."""
+    return [*(factory(n) for n in describe(args)), *(keep(e) for e in extra)]
 
 
 def plant_finished(nodes: Sequence[Node]) -> Future[bool]:
@@ -81,15 +79,10 @@ def plant_finished(nodes: Sequence[Node]) -> Future[bool]:
         def done() -> None:
             timer.cancel()
             drained.set_result(bool(finished.result()))
-        timer = plant.create_timer(DRAIN_S, done, clock=STEADY_CLOCK)
+        timer = plant.every(DRAIN_S, done)
 
     plant.finished.add_done_callback(start_drain)
     return drained
-
-
-def recorder_factory(sim_time: bool) -> Node:
-    """The recorder node of a composed graph."""
-    return Recorder(parameter_overrides=[Parameter('use_sim_time', value=sim_time)])
 
 
 def main(args: list[str] | None = None) -> int:
@@ -99,12 +92,10 @@ def main(args: list[str] | None = None) -> int:
     record = '--record' in argv[:ros_start]
     if record:
         argv.remove('--record')
-        factories = graph_factories([recorder_factory],
-                                    [Parameter('wait_for_subscribers', value=2)])
-    else:
-        factories = graph_factories()
-    return spin_nodes(factories, argv, until=plant_finished, fresh_process=True)
+    return spin_nodes(compose(GraphArguments(record=record)), argv, until=plant_finished,
+                      fresh_process=True)
 
 
 if __name__ == '__main__':
     raise SystemExit(main())
+

@@ -1,112 +1,111 @@
 """state_estimator: joint positions plus the applied acceleration to the full state.
 
-The estimator fuses sample k's positions with the acceleration the stepper applied
-at sample k-1. With ``input_sync: wait`` (the default under ``use_sim_time``) it
-holds sample k until that acceleration has arrived, so a lock-step run is
-deterministic; with ``latest`` (real time) it uses the newest acceleration it has.
+The estimator fuses sample k's positions with the acceleration the stepper applied at
+sample k-1. With ``estimator.input_sync: wait`` (the default in lock-step) it holds
+sample k until that acceleration has arrived, so a lock-step run is deterministic; with
+``latest`` (real time) it uses the newest acceleration it has.
 
-Inputs with non-finite values, wrong joint names or lengths, stamps older than the
-last sample, or (wall clock only) stamps older than ``safety.max_input_age_s`` are
-rejected and counted; no estimate goes out for them, so the controller, starved,
-stops commanding.
+Inputs with non-finite values, wrong joint names or lengths, stamps older than the last
+sample, stamps ahead of the newest known time (the wall clock in real time, /clock in
+lock-step, and for the applied acceleration the newest position sample), or (real
+time) stamps older than ``safety.max_input_age_s`` are rejected and counted; no
+estimate goes out for them, so the controller, starved, stops commanding. The status
+turns WARN when no positions have come for ``safety.max_input_age_s``, STALE after a
+whole diagnostics period.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import AccelStamped
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
-from cip_ros.core.estimation import make_estimator
+from cip_ros.core.estimation import DifferenceEstimator, KalmanEstimator, make_estimator
 from cip_ros.core.health import Health
 from cip_ros.core.records import JointPositions
-from cip_ros.core.safety import check_sample_age, check_stamp_order, safety_specs
-from cip_ros.nodes.common import (
-    LOOP_PUBLISHER_QOS,
-    LOOP_SUBSCRIBER_QOS,
-    NodeParameters,
-    route_core_logging,
-    spec,
-    spin_nodes,
-    ThrottledLog,
-    uses_sim_time,
-)
-from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
+from cip_ros.core.safety import check_not_future, check_sample_age, check_stamp_order
+from cip_ros.nodes.base import CipNode
+from cip_ros.nodes.diagnostics import input_health, NodeStatus
+from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
+from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import APPLIED_ACCELERATION, JOINT_POSITIONS, STATE_ESTIMATE
 
-LOCAL = [spec('input_sync', 'auto', '', 'wait: hold a sample until the previous applied '
-              'acceleration is in; latest: use the newest; auto: wait under use_sim_time',
-              choices=('auto', 'wait', 'latest')),
-         *safety_specs('safety.max_input_age_s', 'diagnostics_period_s')]
-READ_ONLY = ('sample_rate_hz', 'diagnostics_period_s')
+Estimator = KalmanEstimator | DifferenceEstimator
 
 
-class StateEstimator(Node):
-    """Runs the core estimator once per encoder sample."""
+class Setup(NamedTuple):
+    """What a configuration of the estimator needs, built before it is accepted."""
+
+    estimator: Estimator
+    design_key: tuple[Any, ...]
+    waits_for_input: bool
+    max_age_ns: int
+    max_future_ns: int
+
+
+class StateEstimator(CipNode):
+    """Runs the core estimator once per position sample."""
+
+    NAME = 'state_estimator'
+    TASK = 'estimate'
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__('state_estimator', namespace=kwargs.pop('namespace', '/cip'),
-                         **kwargs)
-        route_core_logging(self)
-        self.log = ThrottledLog(self)
-        self.params = NodeParameters(self, ('top', 'model', 'estimator', 'encoder'), LOCAL,
-                                     check=self._check, on_change=self._rebuild,
-                                     read_only=READ_ONLY)
-        self.wall_clock = not uses_sim_time(self)
-        self._build(self.params.config)
-        self.monitor = LoopMonitor(self.wall_clock)
+        super().__init__(**kwargs)
+        self.estimator: Estimator | None = None
+        self.params = self.declare_config(self._prepare, self._apply)
         self.dropped_samples = 0
         self._last_stamp_ns = -1
         self._last_msg: JointState | None = None
         self._applied = (-1, 0.0)  # stamp of the sample it was applied at, value
         self._pending: tuple[Time, JointPositions] | None = None
+        self._apply(self.params.config, self.params.prepared)
         self.pub = self.create_publisher(JointState, STATE_ESTIMATE.name, LOOP_PUBLISHER_QOS)
-        self.create_subscription(JointState, JOINT_POSITIONS.name, self._on_positions,
-                                 LOOP_SUBSCRIBER_QOS)
-        self.create_subscription(AccelStamped, APPLIED_ACCELERATION.name, self._on_applied,
-                                 LOOP_SUBSCRIBER_QOS)
-        self.diagnostics = NodeDiagnostics(self, self.params.values['diagnostics_period_s'],
-                                           self.monitor, self._health)
+        self.subscribe(JointState, JOINT_POSITIONS.name, self._on_positions,
+                       LOOP_SUBSCRIBER_QOS)
+        self.subscribe(AccelStamped, APPLIED_ACCELERATION.name, self._on_applied,
+                       LOOP_SUBSCRIBER_QOS)
+        self.start_diagnostics(self.params.config.diagnostics_period_s)
 
-    @staticmethod
-    def _check(config: Config, values: dict[str, Any]) -> None:
-        make_estimator(config.model, config.estimator, config.encoder, config.dt_s)
+    # Parameters ----------------------------------------------------------------------
+    def _prepare(self, config: Config) -> Setup:
+        key = (config.model, config.estimator.estimator_type,
+               config.estimator.cart_accel_noise_m_s2,
+               config.estimator.pendulum_accel_noise_rad_s2,
+               config.estimator.difference_cutoff_hz, config.encoder.cart_counts_per_m,
+               config.encoder.pendulum_counts_per_rev, config.dt_s)
+        current = self.estimator
+        if current is not None and key == self.params.prepared.design_key:
+            estimator: Estimator = current  # only node settings changed: the estimate runs on
+        else:
+            estimator = make_estimator(config.model, config.estimator, config.encoder,
+                                       config.dt_s)
+        sync = config.estimator.input_sync
+        waits = (config.mode == 'lockstep') if sync == 'auto' else sync == 'wait'
+        return Setup(estimator, key, waits, int(round(config.safety.max_input_age_s * 1e9)),
+                     int(round(config.safety.max_future_s * 1e9)))
 
-    def _build(self, config: Config) -> None:
-        self._design = (config.model, config.estimator, config.encoder, config.dt_s)
-        self.estimator = make_estimator(*self._design)
-        self._apply_settings()
+    def _apply(self, config: Config, setup: Setup) -> None:
+        if self.estimator is not None and setup.estimator is not self.estimator:
+            self.get_logger().info('estimator redesigned; it re-initialises on the next sample')
+        self.estimator = setup.estimator
+        self.waits_for_input = setup.waits_for_input
+        self._max_age_ns = setup.max_age_ns
+        self._max_future_ns = setup.max_future_ns
 
-    def _apply_settings(self) -> None:
-        """The node settings, which leave the estimate running: input sync, input age."""
-        self.waits_for_input = self._waits_for_input()
-        self._max_age_ns = int(round(self.params.values['safety.max_input_age_s'] * 1e9))
-
-    def _rebuild(self, config: Config, values: dict[str, Any]) -> None:
-        if (config.model, config.estimator, config.encoder, config.dt_s) == self._design:
-            self._apply_settings()  # only a node setting changed: the estimate runs on
-            return
-        self._build(config)
-        self.get_logger().info('estimator redesigned; it re-initialises on the next sample')
-
-    def _waits_for_input(self) -> bool:
-        sync = str(self.params.values['input_sync'])
-        if sync == 'auto':
-            return not self.wall_clock
-        return sync == 'wait'
-
+    # Per sample ----------------------------------------------------------------------
     def _on_applied(self, msg: AccelStamped) -> None:
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         try:
             value = conv.msg_to_accel(msg)
             check_stamp_order(stamp_ns, self._applied[0])
+            # The applied acceleration answers a position sample this node has seen.
+            check_not_future(stamp_ns, self._last_stamp_ns, self._max_future_ns)
         except MessageError as err:
             self.log.reject('applied acceleration', err)
             return
@@ -117,12 +116,19 @@ class StateEstimator(Node):
             self._estimate(*pending)
 
     def _on_positions(self, msg: JointState) -> None:
+        if self.fault is not None:
+            return
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         try:
             positions = conv.msg_to_positions(msg)
             check_stamp_order(stamp_ns, self._last_stamp_ns)
-            if self.wall_clock:
-                check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
+            if self.realtime:
+                now = time.time_ns()
+                check_sample_age(stamp_ns, now, self._max_age_ns)
+                check_not_future(stamp_ns, now, self._max_future_ns)
+            else:
+                check_not_future(stamp_ns, self.get_clock().now().nanoseconds,
+                                 self._max_future_ns)
         except MessageError as err:
             self.log.reject('joint positions', err)
             return
@@ -139,6 +145,7 @@ class StateEstimator(Node):
 
     def _estimate(self, stamp: Time, positions: JointPositions) -> None:
         first = self._last_stamp_ns < 0
+        assert self.estimator is not None
         state = self.estimator.update(positions, 0.0 if first else self._applied[1])
         stamp_ns = conv.stamp_to_ns(stamp)
         self._last_stamp_ns = stamp_ns
@@ -146,17 +153,27 @@ class StateEstimator(Node):
         self.pub.publish(self._last_msg)
         self.monitor.output(stamp_ns)
 
-    def _health(self) -> NodeStatus:
-        waiting = self._pending is not None
-        level = Health.OK
-        message = 'waiting for the applied acceleration' if waiting else 'estimating'
+    def enter_safe_state(self, reason: str) -> None:
+        """A fault: publish no estimate (the controller starves and trips)."""
+        self._pending = None
+
+    # Diagnostics ---------------------------------------------------------------------
+    def health(self) -> NodeStatus:
+        """OK while estimating; WARN or STALE when positions stop."""
+        config = self.params.config
+        stopped = input_health(self.monitor, config.safety.max_input_age_s,
+                               config.diagnostics_period_s, 'position sample')
         if self._last_stamp_ns < 0:
-            message = 'waiting for the first sample'
-        return level, message, [
-            ('estimator_type', self.params.config.estimator.estimator_type),
-            ('waits_for_input', self.waits_for_input),
-            ('rejected_messages', self.log.rejected),
-            ('dropped_samples', self.dropped_samples)]
+            level, message = Health.OK, 'waiting for the first sample'
+        elif stopped is not None:
+            level, message = stopped[0], stopped[1]
+        elif self._pending is not None:
+            level, message = Health.OK, 'waiting for the applied acceleration'
+        else:
+            level, message = Health.OK, 'estimating'
+        return level, message, [('estimator_type', config.estimator.estimator_type),
+                                ('waits_for_input', self.waits_for_input),
+                                ('dropped_samples', self.dropped_samples)]
 
 
 def main(args: list[str] | None = None) -> int:

@@ -22,21 +22,23 @@ from pathlib import Path
 import shutil
 import sys
 import time
+from typing import Any
 
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 
 from cip_ros.analysis.bagdata import load_run, RunData
 from cip_ros.analysis.report import analyze_run, plot_runs, RunAnalysis, to_csv
 from cip_ros.core.config import load_config
 from cip_ros.core.errors import CipError
-from cip_ros.core.paper import PEAK_CART_M, TABLE_II, TABLE_III
+from cip_ros.core.paper import paper_row
 from cip_ros.core.runner import run_closed_loop, with_controller
 from cip_ros.core.scenarios import config_dir, get_scenario
-from cip_ros.nodes.common import spin_nodes, STEADY_CLOCK
+from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.recorder import Recorder
-from cip_ros.nodes.sim_graph import graph_factories, plant_finished
+from cip_ros.nodes.sim_graph import compose, plant_finished
+from cip_ros.nodes.spin import spin_nodes
 
 
 @dataclass(frozen=True)
@@ -65,18 +67,18 @@ class _Progress(Node):
 
     def __init__(self, plant: Callable[[], PlantSim | None], label: str,
                  period_s: float) -> None:
-        super().__init__('experiment_progress', namespace='/cip')
+        super().__init__('experiment_progress')
         self._plant = plant
         self._label = label
         self._start = time.monotonic()
-        self.create_timer(period_s, self._report, clock=STEADY_CLOCK)
+        self.create_timer(period_s, self._report, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _report(self) -> None:
         plant = self._plant()
         if plant is None or plant.samples < 0:
             return
-        done = plant.plant.time_s
-        total = (plant.samples - 1) * plant.plant.dt_s
+        done = plant.rig.plant.time_s
+        total = (plant.samples - 1) * plant.rig.plant.dt_s
         wall = time.monotonic() - self._start
         print(f'  {self._label}: {done:6.1f} / {total:.1f} s simulated, '
               f'{done / wall if wall > 0 else 0.0:.1f}x real time', flush=True)
@@ -88,33 +90,23 @@ def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
     metadata = {'label': spec.label, 'controller_type': spec.controller_type,
                 'alpha': spec.alpha, 'scenario': spec.scenario, 'mode': mode,
                 'sensors': 'encoders', 'sample_rate_hz': load_config(params_file).sample_rate_hz}
+    extra: dict[str, Any] = {'recorder.storage': storage,
+                             'recorder.metadata_json': json.dumps(metadata)}
+    if duration_s is not None:
+        extra['sim.duration_s'] = duration_s
+    graph = GraphArguments(params_file=str(params_file), record=True, bag_path=str(bag),
+                           mode=mode, controller_type=spec.controller_type,
+                           alpha=str(spec.alpha), scenario=spec.scenario, extra=extra)
     created: list[Node] = []
-
-    def recorder(sim_time: bool) -> Node:
-        return Recorder(parameter_overrides=[
-            Parameter('use_sim_time', value=sim_time), Parameter('bag_path', value=str(bag)),
-            Parameter('storage', value=storage),
-            Parameter('metadata_json', value=json.dumps(metadata))])
 
     def plant() -> PlantSim | None:
         node = created[0] if created else None
         return node if isinstance(node, PlantSim) else None
 
-    def progress(sim_time: bool) -> Node:
-        return _Progress(plant, spec.label, progress_s)
-
-    factories = graph_factories([recorder, progress],
-                                [Parameter('wait_for_subscribers', value=2)], created)
-    overrides = {'controller_type': spec.controller_type, 'alpha': spec.alpha,
-                 'scenario': spec.scenario, 'mode': mode,
-                 'disturbance_scenario': spec.scenario}
-    if duration_s is not None:
-        overrides['duration_s'] = duration_s
-    args = ['--ros-args', '--params-file', str(params_file)]
-    for key, value in overrides.items():
-        args += ['-p', f'{key}:={value}']
+    factories = compose(graph, [lambda: _Progress(plant, spec.label, progress_s)], created)
     start = time.monotonic()
-    code = spin_nodes(factories, args, until=plant_finished)
+    code = spin_nodes(factories, ['experiment', '--ros-args', '--params-file', str(params_file)],
+                      until=plant_finished)
     if code != 0:
         raise CipError(f'run {spec.label} failed (exit code {code})')
     return time.monotonic() - start
@@ -129,14 +121,7 @@ def _cell(value: float | None, digits: int = 4) -> str:
 
 
 def _paper(spec: RunSpec) -> dict[str, float]:
-    if spec.scenario != 'stabilization':
-        return {}
-    if spec.controller_type == 'ilqr':
-        return {**TABLE_II['ilqr'], 'peak_cart_m': PEAK_CART_M['ilqr']}
-    row = dict(TABLE_III.get(round(spec.alpha, 3), {}))
-    if round(spec.alpha, 3) == 0.7:
-        row['peak_cart_m'] = PEAK_CART_M['smc']
-    return row
+    return paper_row(spec.controller_type, spec.alpha, spec.scenario) or {}
 
 
 def _ideal(spec: RunSpec, params_file: Path, duration_s: float | None) -> dict[str, float]:

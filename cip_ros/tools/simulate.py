@@ -18,7 +18,7 @@ from typing import Any
 
 from cip_ros.core.config import Config, load_config
 from cip_ros.core.errors import CipError
-from cip_ros.core.paper import TABLE_II, TABLE_III
+from cip_ros.core.paper import paper_row
 from cip_ros.core.runner import run_closed_loop, SENSOR_MODES, with_controller
 from cip_ros.core.scenarios import config_dir, load_scenarios
 
@@ -38,12 +38,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--duration', type=float, help='override the scenario length (s)')
     parser.add_argument('--json', action='store_true', help='print the metrics as JSON')
     return parser
-
-
-def _paper_row(controller: str, alpha: float) -> dict[str, float] | None:
-    if controller == 'ilqr':
-        return TABLE_II['ilqr']
-    return TABLE_III.get(round(alpha, 3))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                 'accel_limited_samples': int(run.accel_limited.sum()),
                 'rate_limited_samples': int(run.rate_limited.sum()),
                 **run.metrics().as_dict(),
-                'paper': _paper_row(name, config.controller.alpha)
-                if scenario.name == 'stabilization' else None,
+                'paper': paper_row(name, config.controller.alpha, scenario.name),
             })
     except CipError as err:
         print(f'simulate: error: {err}', file=sys.stderr)

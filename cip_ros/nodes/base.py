@@ -1,0 +1,176 @@
+"""The one shape of a cip_ros node: parameters first, guarded callbacks, a safe state.
+
+A node file holds one ``CipNode`` subclass. Its ``__init__`` calls ``declare_config`` (the
+node's parameters from the one configuration, validated before they take effect), then
+makes its publishers, subscriptions and timers with ``subscribe``, ``every`` and
+``serve``. Work happens in those callbacks, one call into the ROS-free core each.
+
+Every callback made that way is guarded: an exception in it (a bug, never a user error:
+inputs are validated before use) is caught at the node's boundary, logged with its
+traceback once, reported as ERROR on /diagnostics, and puts the node in its safe state
+(``enter_safe_state``: the controller stops commanding, the stepper driver stops the
+cart, ...). The process, and with it the other nodes of a composed graph, runs on.
+
+Time: ``mode`` decides. In ``lockstep`` a loop node runs on the simulation's /clock
+(``use_sim_time`` is set for it) and its wall-clock checks are off, since the loop waits
+for every sample. In ``realtime`` the wall-clock safety checks are on, and a loop node
+refuses ``use_sim_time:=true``: on a rig nothing may switch them off.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+import traceback
+from typing import Any, ClassVar, TypeVar
+
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile
+from rclpy.service import Service
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
+
+from cip_ros.core.config import Config
+from cip_ros.core.errors import ConfigError
+from cip_ros.core.health import Health
+from cip_ros.nodes.clocks import resettable_timer_clock
+from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
+from cip_ros.nodes.logs import route_core_logging, ThrottledLog
+from cip_ros.nodes.parameters import NodeParameters
+
+Prepared = TypeVar('Prepared')
+
+
+class CipNode(Node):
+    """Base of every cip_ros node.
+
+    Class attributes: ``NAME`` (the node name and its key in the configuration), ``TASK``
+    (the second half of its /diagnostics status name) and ``HARDWARE_ID``.
+    """
+
+    NAME: ClassVar[str]
+    TASK: ClassVar[str]
+    HARDWARE_ID: ClassVar[str] = 'none'
+    USES_SIM_TIME_IN_LOCKSTEP: ClassVar[bool] = True
+    """A loop node follows /clock in lock-step; the plant, which publishes it, does not."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        namespace = kwargs.pop('namespace', None) or ''
+        super().__init__(self.NAME, namespace=namespace, **kwargs)
+        self.full_name = self.get_fully_qualified_name()
+        route_core_logging(self)
+        self.log = ThrottledLog(self)
+        self.timer_clock = Clock(clock_type=ClockType.STEADY_TIME)
+        """This node's steady clock for timers that are never reset (one per node keeps
+        the timers of each clock few; see cip_ros.nodes.clocks)."""
+        self.fault: str | None = None
+        self.faults = 0
+        self.realtime = True
+        self.monitor = LoopMonitor(True)
+        self.diagnostics: NodeDiagnostics | None = None
+
+    # Parameters ---------------------------------------------------------------------
+    def declare_config(self, prepare: Callable[[Config], Prepared],
+                       apply: Callable[[Config, Prepared], None] | None = None, *,
+                       computed: tuple[tuple[str, Any], ...] = (),
+                       fixed: bool = False) -> NodeParameters[Prepared]:
+        """Declare this node's parameters; fix its time base from ``mode``."""
+        guarded_apply = None if apply is None else self._guard_apply(apply)
+        params = NodeParameters(self, self.NAME, prepare, guarded_apply, computed=computed,
+                                fixed=fixed)
+        self.realtime = params.config.mode == 'realtime'
+        sim_time = self.get_parameter('use_sim_time').value is True
+        if self.realtime and sim_time:
+            raise ConfigError(f'node {self.get_fully_qualified_name()}: mode = realtime runs on '
+                              f'the wall clock with every safety check on; use_sim_time:=true '
+                              f'would make it follow /clock (leave use_sim_time false)')
+        if not self.realtime and not sim_time and self.USES_SIM_TIME_IN_LOCKSTEP:
+            self.set_parameters([Parameter('use_sim_time', value=True)])
+        self.monitor = LoopMonitor(self.realtime)
+        return params
+
+    def _guard_apply(self, apply: Callable[[Config, Prepared], None]
+                     ) -> Callable[[Config, Prepared], None]:
+        def guarded(config: Config, prepared: Prepared) -> None:
+            try:
+                apply(config, prepared)
+            except Exception as err:  # the node's safe state instead of a dead process
+                self._callback_failed('parameter change', err)
+        return guarded
+
+    # Guarded callbacks ----------------------------------------------------------------
+    def subscribe(self, msg_type: Any, topic: str, callback: Callable[[Any], None],
+                  qos: QoSProfile | int, *, raw: bool = False) -> Subscription[Any]:
+        """A subscription whose callback is guarded."""
+        def guarded(msg: Any) -> None:
+            try:
+                callback(msg)
+            except Exception as err:  # the node's safe state instead of a dead process
+                self._callback_failed(f'{topic} callback', err)
+        return self.create_subscription(msg_type, topic, guarded, qos, raw=raw)
+
+    def every(self, period_s: float, callback: Callable[[], None], *,
+              resettable: bool = False) -> Timer:
+        """A steady-clock timer whose callback is guarded.
+
+        ``resettable``: the node resets this timer, so it gets a clock of its own.
+        """
+        def guarded() -> None:
+            try:
+                callback()
+            except Exception as err:  # the node's safe state instead of a dead process
+                self._callback_failed(f'{getattr(callback, "__name__", "timer")} timer', err)
+        clock = resettable_timer_clock() if resettable else self.timer_clock
+        return self.create_timer(period_s, guarded, clock=clock)
+
+    def serve(self, srv_type: Any, name: str,
+              callback: Callable[[Any, Any], Any]) -> Service[Any, Any]:
+        """A service whose callback is guarded (a failure answers with the empty response)."""
+        def guarded(request: Any, response: Any) -> Any:
+            try:
+                return callback(request, response)
+            except Exception as err:  # the node's safe state instead of a dead process
+                self._callback_failed(f'{name} service', err)
+                return response
+        return self.create_service(srv_type, name, guarded)
+
+    def _callback_failed(self, where: str, err: Exception) -> None:
+        self.faults += 1
+        reason = f'{where} failed: {type(err).__name__}: {err}'
+        first = self.fault is None
+        if first:
+            self.fault = reason
+            self.get_logger().error(f'{reason}; entering the safe state\n'
+                                    f'{traceback.format_exc()}')
+        else:
+            self.log.error('fault', f'{reason} (fault {self.faults})')
+        try:
+            self.enter_safe_state(reason)
+        except Exception as again:  # the last resort must not throw either
+            self.get_logger().error(f'safe state failed too: {type(again).__name__}: {again}')
+        if first and self.diagnostics is not None:
+            self.diagnostics.publish()
+
+    def enter_safe_state(self, reason: str) -> None:
+        """Stop doing what could move the cart; every node overrides this."""
+
+    # Diagnostics ----------------------------------------------------------------------
+    def start_diagnostics(self, period_s: float) -> NodeDiagnostics:
+        """The node's /diagnostics status, every ``period_s`` and on demand."""
+        self.diagnostics = NodeDiagnostics(self, self.TASK, self.HARDWARE_ID, period_s,
+                                           self.monitor, self._status, self.timer_clock)
+        return self.diagnostics
+
+    def _status(self) -> NodeStatus:
+        level, message, own = self.health()
+        values = [('node', self.full_name), *own,
+                  ('rejected_messages', self.log.rejected), ('faults', self.faults)]
+        if self.fault is not None:
+            return Health.ERROR, f'fault: {self.fault}', values
+        return level, message, values
+
+    def health(self) -> NodeStatus:
+        """The node's own level, message and key-value pairs."""
+        return Health.OK, 'running', ()

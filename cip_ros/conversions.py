@@ -166,6 +166,20 @@ def msg_to_stepper(msg: JointState) -> tuple[float, int]:
     return rate[0], int(position[0])
 
 
+def stepper_outputs(command: StepperCommand, disturbance_m_s2: float, stamp: Time,
+                    reuse: tuple[AccelStamped, AccelStamped, JointState] | None = None
+                    ) -> tuple[AccelStamped, AccelStamped, JointState]:
+    """The stepper driver's three outputs for one sample.
+
+    The applied acceleration, the injected disturbance and the pulses, filled into
+    ``reuse`` when given.
+    """
+    applied, injected, pulses = reuse or (None, None, None)
+    return (accel_to_msg(command.applied_acceleration_m_s2, stamp, applied),
+            accel_to_msg(disturbance_m_s2, stamp, injected),
+            stepper_to_msg(command, stamp, pulses))
+
+
 def health_to_msg(reports: Sequence[HealthReport], stamp: Time) -> DiagnosticArray:
     """Health reports as one diagnostic_msgs/DiagnosticArray (values as strings)."""
     msg = DiagnosticArray()

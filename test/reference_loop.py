@@ -31,7 +31,7 @@ class Rig:
     g: float = 9.81
     m_p: float = 0.188
     half_length: float = 0.34
-    inertia: float = 0.188 * 0.34**2 / 3.0
+    inertia: float = 0.0072442667  # m_p L^2 / 3 to 8 digits, as config/cip_ros.yaml
     damping: float = 0.001
 
     @property

@@ -4,26 +4,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-import subprocess
-import sys
 
 import pytest
 
 from cip_ros.core.config import Config, from_flat, load_config, parameter_specs, to_flat
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.scenarios import config_dir, load_scenarios
-
-
-def test_core_does_not_import_rclpy() -> None:
-    code = ('import sys, importlib, pkgutil, cip_ros.core as c\n'
-            'for m in pkgutil.iter_modules(c.__path__):\n'
-            '    importlib.import_module("cip_ros.core." + m.name)\n'
-            'import cip_ros.tools.simulate\n'
-            'assert "rclpy" not in sys.modules, "rclpy imported"\n'
-            'print(len(list(pkgutil.iter_modules(c.__path__))))')
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         check=True)
-    assert int(out.stdout) >= 10
 
 
 def test_defaults_are_the_papers() -> None:

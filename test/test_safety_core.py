@@ -18,7 +18,6 @@ from cip_ros.core.safety import (
     check_not_future,
     check_sample_age,
     check_stamp_order,
-    next_stepper_velocity,
     RailGuard,
     stop_time_bound_s,
     StopRamp,
@@ -36,7 +35,7 @@ UPRIGHT = PlantState(0.0, 0.0, 0.01, 0.0)
 def _guarded_step(driver: StepperDriver, rail: RailGuard, position: float,
                   accel: float) -> tuple[float, bool]:
     """One sample as the stepper node runs it: brake when the guard says so."""
-    wanted = next_stepper_velocity(driver.config, driver.velocity_m_s, accel, DT)
+    wanted = driver.next_velocity(accel)
     braked = rail.must_brake(position, wanted)
     if braked:
         driver.stop()
@@ -67,7 +66,7 @@ def test_next_velocity_is_what_the_stepper_driver_holds() -> None:
         driver = StepperDriver(STEPPER, DT)
         driver.velocity_m_s = rng.uniform(-1.0, 1.0)
         accel = rng.uniform(-60.0, 60.0)
-        predicted = next_stepper_velocity(STEPPER, driver.velocity_m_s, accel, DT)
+        predicted = driver.next_velocity(accel)
         driver.command(accel)
         assert predicted == driver.velocity_m_s
 

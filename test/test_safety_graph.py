@@ -283,13 +283,13 @@ def test_lockstep_fall_trips_the_controller_and_the_stalled_plant_ends_the_run(
                                                      '-p', 'safety.stall_timeout_s:=0.3'], push)
     assert code == 2  # a stalled run fails sim_graph (and experiment) too
     plant, controller = _node(nodes, PlantSim), _node(nodes, ControllerNode)
-    assert plant.finished.result() is False and plant.stalled
+    assert plant.finished.result() is False and plant.session.stalled
     assert plant.rig.plant.sample < 5000
     supervisor = controller.supervisor
     assert supervisor.state is ArmState.TRIPPED and supervisor.trips == 1
     assert 'pendulum fell: |theta| =' in supervisor.reason
     # No command after the trip: the last one is for the sample before the plant stopped.
-    assert max(probe.commands) < plant.rig.plant.sample * plant.dt_ns
+    assert max(probe.commands) < plant.rig.plant.sample * plant.session.dt_ns
     ok, why = supervisor.arm(controller._last_state, 0.0)
     assert not ok and 'safety.arm_angle_rad' in why
     trip = [r for r in reports if _node_of(r) == '/cip/controller' and r.level is Health.ERROR]
@@ -377,21 +377,21 @@ def test_stepper_watchdog_and_rail_limits_on_a_realtime_rig() -> None:
             executor.add_node(node)
         try:
             assert spin_until(executor, lambda: len(probe.truth) > 50
-                              and stepper.position_referenced, 20.0), 'rig did not start'
+                              and stepper.drive.referenced, 20.0), 'rig did not start'
             # 1. Full speed (1 m/s after 50 ms at 20 m/s^2), then silence: the watchdog
             # ramps to a stop at a_max.
             commander.burst(20.0, 70)
             assert spin_until(executor, lambda: commander.done, 2.0)
             last = commander.last_stamp_ns
-            assert spin_until(executor, lambda: stepper._stopped, 2.0)
+            assert spin_until(executor, lambda: stepper.watchdog.state == 'stopped', 2.0)
             spin_for(executor, 0.05)
             ramp_stop = stop_time_s(probe.truth_array(), last)
             ramp = probe.truth_array()
             ramp = ramp[ramp[:, 0] >= last]
-            assert stepper.watchdog_stops == 1 and stepper.rail_brake_samples == 0
+            assert stepper.watchdog.stops == 1 and stepper.drive.braked_samples == 0
             # 2. Flat out towards the rail's end: braked inside the soft limit, held there.
             commander.hold(-20.0)
-            assert spin_until(executor, lambda: stepper.rail_brake_samples > 0, 3.0)
+            assert spin_until(executor, lambda: stepper.drive.braked_samples > 0, 3.0)
             spin_for(executor, 0.5)
             held = probe.truth_array()[-300:]
             report = stepper.diagnostics.report()
@@ -465,7 +465,7 @@ def test_runtime_changes_are_validated_by_every_node(monkeypatch: pytest.MonkeyP
         stepper = nodes[StepperDriverNode]
         assert stepper.set_parameters([Parameter('safety.soft_limit_m',
                                                  value=0.3)])[0].successful
-        assert stepper.rail.soft_limit_m == 0.3
+        assert stepper.drive.rail.soft_limit_m == 0.3
         for node in nodes.values():
             node.destroy_node()
     finally:
@@ -1055,7 +1055,8 @@ BAD_FILES = {
 def test_bad_parameter_files_exit_nonzero_naming_value_and_limit(tmp_path: Path) -> None:
     procs = {}
     extra = {'controller_design': ('controller', 'q_diag: [0.0, 0.0, 0.0, 0.0, 0.0]',
-                                   ('LQR', 'not stabilizing')),
+                                   ('no design for q_diag = [0.0, 0.0, 0.0, 0.0, 0.0]',
+                                    'not stab')),
              'controller_arming': ('controller', 'safety:\n      arm_angle_rad: 0.6',
                                    ('arm_angle_rad = 0.6 must be < safety.fall_angle_rad',))}
     cases = {k: (k, *v) for k, v in BAD_FILES.items()} | extra

@@ -67,9 +67,10 @@ class PhysicalParameters:
                                     low_open=True)
     half_length_m: float = param(0.34, 'm', 'Pivot to centre of mass L (half-length)',
                                  low=0.0, high=10.0, low_open=True)
-    inertia_kg_m2: float = param(0.188 * 0.34**2 / 3.0, 'kg m^2',
-                                 'Pendulum inertia I about its centre of mass', low=0.0,
-                                 high=100.0, low_open=True)
+    inertia_kg_m2: float = param(0.0072442667, 'kg m^2',
+                                 'Pendulum inertia I about its centre of mass (uniform rod: '
+                                 'm_p L^2 / 3, to 8 digits)', low=0.0, high=100.0,
+                                 low_open=True)
     damping_n_m_s: float = param(0.001, 'N m s/rad', 'Viscous pivot damping k_d', low=0.0,
                                  high=100.0)
 
@@ -282,6 +283,28 @@ class RecorderConfig:
 
 
 @dataclass(frozen=True)
+class RigConfig:
+    """The serial link to the rig's device (docs/device_protocol.md, docs/rig.md)."""
+
+    port: str = param('/dev/ttyACM0', '', 'Serial device of the rig (a USB CDC port, or the pty '
+                      'virtual_rig prints)')
+    baud_rate: int = param(2000000, 'baud', 'Line rate of a UART bridge (USB CDC ignores it); '
+                           'at least 1 Mbaud for a 1 kHz STATE stream', low=9600, high=12000000)
+    protocol_version: int = param(1, '', 'Device protocol version the bridge speaks; a device '
+                                  'that reports another is refused at configure', low=1,
+                                  high=255)
+    command_timeout_s: float = param(0.02, 's', 'The device ramps the cart to a stop and '
+                                     'disables the outputs when no valid command has come for '
+                                     'this long (sent in CONFIG)', low=0.002, high=1.0)
+    lost_after_s: float = param(0.1, 's', 'No STATE from the device for this long: the device '
+                                'is lost and the bridge goes to its error path', low=0.005,
+                                high=10.0)
+    reply_timeout_s: float = param(0.5, 's', 'How long the bridge waits for the reply to a '
+                                   'request (IDENTIFY, CONFIG, ARM, DISARM)', low=0.01,
+                                   high=10.0)
+
+
+@dataclass(frozen=True)
 class Config:
     """Everything a run needs: the top-level settings and one section per subject."""
 
@@ -312,6 +335,7 @@ class Config:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    rig: RigConfig = field(default_factory=RigConfig)
 
     @property
     def dt_s(self) -> float:
@@ -338,6 +362,7 @@ SECTIONS: dict[str, Section] = {
     'safety': Section('safety.', ()),
     'sim': Section('sim.', ('plant_sim',)),
     'recorder': Section('recorder.', ('recorder',)),
+    'rig': Section('rig.', ('rig_bridge',)),
 }
 """Sections of Config; top-level fields of Config name their nodes themselves."""
 

@@ -11,7 +11,7 @@ from typing import Protocol
 
 from cip_ros.core.config import ControllerConfig, PhysicalParameters
 from cip_ros.core.design import design_ilqr, design_sliding_surface
-from cip_ros.core.errors import ConfigError, MessageError
+from cip_ros.core.errors import ConfigError, DesignError, MessageError
 from cip_ros.core.records import ControlCommand, PlantState
 
 
@@ -135,3 +135,27 @@ def make_controller(controller_type: str, model: PhysicalParameters,
     if controller_type == 'smc':
         return IntegralSlidingMode(model, tuning, dt_s)
     raise ConfigError(f'controller_type = {controller_type!r} is not one of ilqr, smc')
+
+
+def transferred(controller_type: str, model: PhysicalParameters, tuning: ControllerConfig,
+                dt_s: float, state: PlantState | None,
+                command_m_s2: float) -> IntegralLqr | IntegralSlidingMode:
+    """A new controller that takes over without a jump (bumpless transfer).
+
+    Its integral state is solved for so that its first command at ``state`` equals
+    ``command_m_s2``, the last one sent (``state`` None: a fresh start). Raises DesignError
+    when no finite integral state does that (an overflow, a zero integral gain), so a change
+    that cannot be transferred is refused before it takes effect.
+    """
+    law = make_controller(controller_type, model, tuning, dt_s)
+    if state is None:
+        return law
+    try:
+        law.align_integral(state, command_m_s2)
+        u = law.output(state, law.integral_m_s)
+    except (ArithmeticError, ValueError) as err:
+        raise DesignError(f'the bumpless transfer to this design fails: {err}') from err
+    if not (math.isfinite(law.integral_m_s) and math.isfinite(u)):
+        raise DesignError(f'the bumpless transfer to this design gives an integral state of '
+                          f'{law.integral_m_s!r} m s and u = {u!r} m/s^2')
+    return law

@@ -26,11 +26,12 @@ stops at +-0.5 m and soft limits at +-0.45 m; the paper's stabilisation runs pea
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 import math
 
-from cip_ros.core.config import SafetyConfig, StepperConfig
+from cip_ros.core.config import SafetyConfig
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import PlantState
 
@@ -81,18 +82,6 @@ def stop_time_bound_s(command_timeout_s: float, max_velocity_m_s: float,
     ``margin_s`` covers the watchdog's look-up period (5 ms) and process scheduling.
     """
     return command_timeout_s + max_velocity_m_s / max_acceleration_m_s2 + margin_s
-
-
-def next_stepper_velocity(config: StepperConfig, velocity_m_s: float,
-                          acceleration_m_s2: float, dt_s: float) -> float:
-    """The velocity the stepper driver will hold after one sample of ``acceleration_m_s2``.
-
-    The same limits as ``StepperDriver.command``: acceleration, then velocity, clipped.
-    """
-    a_max = config.max_acceleration_m_s2
-    accel = min(max(acceleration_m_s2, -a_max), a_max)
-    v_max = config.max_velocity_m_s
-    return min(max(velocity_m_s + accel * dt_s, -v_max), v_max)
 
 
 class RailGuard:
@@ -342,3 +331,135 @@ class ArmingSupervisor:
         self.state, self.armed = ArmState.TRIPPED, False
         self.reason = reason
         self.trips += 1
+
+
+class CommandGate:
+    """Which commands may move the cart: the stepper driver's rules against foreign ones.
+
+    A command is followed only when it answers an encoder sample seen within the last
+    ``memory`` samples, while the controller says it is armed, and while the command
+    topic has a single publisher. A second publisher is a second commander: from then on
+    every command is refused (``refusing`` says why) until one publisher is left and the
+    controller arms again.
+    """
+
+    def __init__(self, memory: int) -> None:
+        self._samples: deque[int] = deque(maxlen=max(1, memory))
+        self._sample_set: set[int] = set()
+        self.controller_armed = False
+        self.commanders = 0
+        self.refusing: str | None = None
+        self.refused = 0
+
+    def sample(self, stamp_ns: int) -> None:
+        """An encoder sample stamped ``stamp_ns`` was seen."""
+        samples = self._samples
+        if len(samples) == samples.maxlen:
+            self._sample_set.discard(samples[0])
+        samples.append(stamp_ns)
+        self._sample_set.add(stamp_ns)
+
+    def armed(self, armed: bool) -> bool:
+        """The controller's arm state; True when it ends a refusal (one commander left)."""
+        resumed = armed and not self.controller_armed and self.refusing is not None \
+            and self.commanders <= 1
+        if resumed:
+            self.refusing = None
+        self.controller_armed = armed
+        return resumed
+
+    def publishers(self, count: int, topic: str) -> bool:
+        """The publishers on the command topic; True when this starts a refusal."""
+        self.commanders = count
+        if count > 1 and self.refusing is None:
+            self.refusing = (f'{count} publishers on {topic}: a second commander; one must be '
+                             f'left and the controller re-armed')
+            return True
+        return False
+
+    def refuse(self, reason: str) -> None:
+        """Refuse every command from now on (a fault), until the controller re-arms."""
+        self.refusing = reason
+
+    def check(self, stamp_ns: int) -> None:
+        """Raise MessageError unless a command stamped ``stamp_ns`` may move the cart."""
+        if stamp_ns not in self._sample_set:
+            raise MessageError(f'stamp {stamp_ns} ns answers none of the last '
+                               f'{self._samples.maxlen} encoder samples')
+        if self.refusing is not None:
+            self.refused += 1
+            raise MessageError(f'refused: {self.refusing}')
+        if not self.controller_armed:
+            self.refused += 1
+            raise MessageError('refused: the controller is not armed (controller/armed)')
+
+
+class CommandWatchdog:
+    """The stepper driver's watchdog: silence for ``timeout_s`` starts a paced stop ramp.
+
+    ``look`` runs on a slow timer (every ``look_period_s``); a look that comes more than
+    two periods after the last one means this process did not run, and the commands that
+    came in meanwhile are queued behind it: it judges at the next look instead. While
+    ramping, ``due`` says how many stop samples the elapsed time asks for
+    (:class:`StopRamp`). A valid command (``fed``) ends the ramp.
+    """
+
+    def __init__(self, timeout_s: float, dt_s: float, look_period_s: float) -> None:
+        self._deadline = Watchdog(timeout_s)
+        self._ramp = StopRamp(dt_s)
+        self._look_period_ns = int(look_period_s * 1e9)
+        self._last_look_ns: int | None = None
+        self.state = 'ok'
+        """``ok``, ``ramping`` or ``stopped``."""
+        self.stops = 0
+        self.longest_gap_ns = 0
+        """Longest gap between two valid commands since ``window`` was last called."""
+
+    def retime(self, timeout_s: float) -> None:
+        """A new timeout; the time of the last command is kept."""
+        last = self._deadline.last_ns
+        self._deadline = Watchdog(timeout_s)
+        self._deadline.last_ns = last
+
+    def fed(self, now_ns: int) -> bool:
+        """A valid command at ``now_ns``; True when it ends a ramp or a stop."""
+        last = self._deadline.last_ns
+        if last is not None and now_ns - last > self.longest_gap_ns:
+            self.longest_gap_ns = now_ns - last
+        self._deadline.feed(now_ns)
+        resumed = self.state != 'ok'
+        self.state = 'ok'
+        return resumed
+
+    def look(self, now_ns: int) -> bool:
+        """One look for silence; True when the ramp starts now."""
+        last, self._last_look_ns = self._last_look_ns, now_ns
+        if last is not None and now_ns - last > 2 * self._look_period_ns:
+            return False  # this process did not run: judge at the next look
+        if self.state != 'ok' or not self._deadline.expired(now_ns):
+            return False
+        self.start(now_ns)
+        return True
+
+    def start(self, now_ns: int) -> None:
+        """Start the ramp now (silence, or a refusal)."""
+        self.state = 'ramping'
+        self.stops += 1
+        self._ramp.start(now_ns)
+
+    def due(self, now_ns: int) -> int:
+        """Stop samples due while ramping (0 otherwise)."""
+        return self._ramp.due(now_ns) if self.state == 'ramping' else 0
+
+    def stopped(self) -> None:
+        """The cart stands: the ramp is over."""
+        self.state = 'stopped'
+
+    def age_s(self, now_ns: int) -> float:
+        """Time since the last valid command (s)."""
+        return self._deadline.age_s(now_ns)
+
+    def window(self) -> float:
+        """The longest gap between commands since the last call (ms)."""
+        gap, self.longest_gap_ns = self.longest_gap_ns, 0
+        return gap * 1e-6

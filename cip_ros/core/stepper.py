@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import math
 
 from cip_ros.core.config import StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import StepperCommand
+from cip_ros.core.safety import RailGuard
 
 
 def ramp_to_stop(velocity_m_s: float, step_m_s: float) -> float:
@@ -56,6 +58,17 @@ class StepperDriver:
         return StepperCommand(rate_hz, self.total_microsteps, applied, accel_limited,
                               rate_limited)
 
+    def next_velocity(self, acceleration_m_s2: float) -> float:
+        """The velocity ``command(acceleration_m_s2)`` would hold (m/s).
+
+        The acceleration is clipped to its limit, then the velocity to its own.
+        """
+        a_max, v_max = self._a_max, self._v_max
+        accel = a_max if acceleration_m_s2 > a_max else -a_max if acceleration_m_s2 < -a_max \
+            else acceleration_m_s2
+        velocity = self.velocity_m_s + accel * self.dt_s
+        return v_max if velocity > v_max else -v_max if velocity < -v_max else velocity
+
     def command(self, acceleration_m_s2: float, disturbance_m_s2: float = 0.0) -> StepperCommand:
         """Apply one sample of commanded acceleration plus matched disturbance (m/s^2)."""
         if not math.isfinite(acceleration_m_s2):
@@ -73,3 +86,48 @@ class StepperDriver:
         """Ramp towards standstill at the acceleration limit for one sample."""
         return self._issue(ramp_to_stop(self.velocity_m_s, self._a_max * self.dt_s), False,
                            False)
+
+
+class CartDrive:
+    """The stepper driver's decisions for one sample, ROS-free.
+
+    A command plus the matched disturbance d_m(t) of the sample becomes pulses within the
+    rate and acceleration limits (:class:`StepperDriver`); a command that would carry the
+    cart past the rail's soft limit is refused and the cart braked instead
+    (:class:`cip_ros.core.safety.RailGuard`). The position it judges by is the driver's own
+    (issued microsteps), referenced once to the cart encoder.
+    """
+
+    def __init__(self, config: StepperConfig, dt_s: float, rail: RailGuard,
+                 disturbance: Callable[[float], float]) -> None:
+        self.driver = StepperDriver(config, dt_s)
+        self.rail = rail
+        self.disturbance = disturbance
+        self._m_per_microstep = 1.0 / config.microsteps_per_m
+        self._offset_m = 0.0
+        self.referenced = False
+        self.braked_samples = 0
+        self.limited_samples = 0
+
+    @property
+    def position_m(self) -> float:
+        """Cart position from the issued microsteps and the encoder reference (m)."""
+        return self._offset_m + self.driver.total_microsteps * self._m_per_microstep
+
+    def reference(self, encoder_position_m: float) -> None:
+        """Reference the issued microsteps to the cart encoder's position (m)."""
+        self._offset_m = encoder_position_m - self.driver.total_microsteps * \
+            self._m_per_microstep
+        self.referenced = True
+
+    def follow(self, acceleration_m_s2: float, t_s: float) -> tuple[StepperCommand, float, bool]:
+        """One sample of a command at sample time ``t_s``: (pulses, d_m, braked at the rail)."""
+        driver = self.driver
+        d = self.disturbance(t_s)
+        if self.rail.must_brake(self.position_m, driver.next_velocity(acceleration_m_s2 + d)):
+            self.braked_samples += 1
+            return driver.stop(), d, True
+        out = driver.command(acceleration_m_s2, d)
+        if out.acceleration_limited or out.rate_limited:
+            self.limited_samples += 1
+        return out, d, False

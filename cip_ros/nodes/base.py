@@ -20,6 +20,7 @@ refuses ``use_sim_time:=true``: on a rig nothing may switch them off.
 from __future__ import annotations
 
 from collections.abc import Callable
+import time
 import traceback
 from typing import Any, ClassVar, TypeVar
 
@@ -35,6 +36,7 @@ from rclpy.timer import Timer
 from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.health import Health
+from cip_ros.core.safety import check_not_future, check_sample_age
 from cip_ros.nodes.clocks import resettable_timer_clock
 from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
 from cip_ros.nodes.logs import route_core_logging, ThrottledLog
@@ -70,6 +72,8 @@ class CipNode(Node):
         self.realtime = True
         self.monitor = LoopMonitor(True)
         self.diagnostics: NodeDiagnostics | None = None
+        self._max_age_ns = 0
+        self._max_future_ns = 0
 
     # Parameters ---------------------------------------------------------------------
     def declare_config(self, prepare: Callable[[Config], Prepared],
@@ -156,7 +160,30 @@ class CipNode(Node):
     def enter_safe_state(self, reason: str) -> None:
         """Stop doing what could move the cart; every node overrides this."""
 
+    # Input stamps ---------------------------------------------------------------------
+    def set_input_limits(self, config: Config) -> None:
+        """Take the input-age and future-stamp limits of ``safety.*``."""
+        self._max_age_ns = int(round(config.safety.max_input_age_s * 1e9))
+        self._max_future_ns = int(round(config.safety.max_future_s * 1e9))
+
+    def check_input_time(self, stamp_ns: int) -> None:
+        """Raise MessageError for an input stamp too old (real time) or ahead of now.
+
+        Now is the wall clock in real time and the simulation's /clock in lock-step.
+        """
+        if self.realtime:
+            now = time.time_ns()
+            check_sample_age(stamp_ns, now, self._max_age_ns)
+            check_not_future(stamp_ns, now, self._max_future_ns)
+        else:
+            check_not_future(stamp_ns, self.get_clock().now().nanoseconds, self._max_future_ns)
+
     # Diagnostics ----------------------------------------------------------------------
+    def publish_status(self) -> None:
+        """Publish the /diagnostics status now (a safety event)."""
+        if self.diagnostics is not None:
+            self.diagnostics.publish()
+
     def start_diagnostics(self, period_s: float) -> NodeDiagnostics:
         """The node's /diagnostics status, every ``period_s`` and on demand."""
         self.diagnostics = NodeDiagnostics(self, self.TASK, self.HARDWARE_ID, period_s,

@@ -1,20 +1,15 @@
 """controller: the swappable ILQR / integral SMC balancing controller.
 
-``controller_type`` selects the law; ``alpha``, ``k_sw``, ``q_diag``, ``r`` and the
-``model.*`` parameters are its design. Gains are designed at start and on every accepted
-change, and published as the parameters ``gains.k`` (ILQR, eq. 14) and ``gains.c``
-(sliding surface, eq. 13). A change on a running loop is bumpless: the new controller's
-integral state is solved for so that its first command equals the last one sent; a
-change whose transfer cannot be computed (for example an integral state that overflows)
-is rejected with the reason and the old controller runs on.
+``controller_type`` selects the law; ``alpha``, ``k_sw``, ``q_diag``, ``r`` and ``model.*``
+are its design, made at start and on every accepted change and published as the
+parameters ``gains.k`` (ILQR, eq. 14) and ``gains.c`` (sliding surface, eq. 13). A change on
+a running loop is bumpless (cip_ros.core.controllers.transferred); one whose transfer
+cannot be computed is refused and the old controller runs on.
 
-Safety (cip_ros.core.safety.ArmingSupervisor; docs/safety.md): the controller commands
-only while armed, and says so on ``controller/armed``. It trips (disarms, latched) when the
-estimated |theta| exceeds ``safety.fall_angle_rad``, when the cart's stopping point leaves
-+-``safety.soft_limit_m``, in real time when no state estimate has come for
-``safety.state_timeout_s``, and, with ``safety.stop_on_record_loss``, when the recorder
-reports that it cannot write. ``~/arm`` (std_srvs/Trigger) re-arms, with a fresh integral
-state, only from a safe state, and otherwise says why not; ``~/disarm`` stops commanding.
+Safety (cip_ros.core.safety.ArmingSupervisor; docs/safety.md): it commands only while
+armed, and says so on ``controller/armed``. It trips on a fall, a stopping point beyond
+the soft limits, a stale state (real time) and, with ``safety.stop_on_record_loss``, a
+recorder that cannot write. ``~/arm`` re-arms only from a safe state; ``~/disarm`` stops.
 """
 
 from __future__ import annotations
@@ -31,7 +26,12 @@ from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
-from cip_ros.core.controllers import IntegralLqr, IntegralSlidingMode, make_controller
+from cip_ros.core.controllers import (
+    IntegralLqr,
+    IntegralSlidingMode,
+    make_controller,
+    transferred,
+)
 from cip_ros.core.design import design_sliding_surface
 from cip_ros.core.errors import DesignError, MessageError
 from cip_ros.core.health import Health
@@ -40,8 +40,6 @@ from cip_ros.core.safety import (
     ArmingLimits,
     ArmingSupervisor,
     ArmState,
-    check_not_future,
-    check_sample_age,
     check_stamp_order,
     Watchdog,
 )
@@ -87,7 +85,7 @@ class ControllerNode(CipNode):
         self._last_state_stamp_ns = -1
         self._last_command_stamp_ns = -1
         self._last_msg: AccelStamped | None = None
-        self._timing(config)
+        self.set_input_limits(config)
         self.pub = self.create_publisher(AccelStamped, COMMAND.name, LOOP_PUBLISHER_QOS)
         self.armed_pub = self.create_publisher(Bool, ARMED.name, LATCHED_QOS)
         self.subscribe(JointState, STATE_ESTIMATE.name, self._on_state, LOOP_SUBSCRIBER_QOS)
@@ -116,22 +114,16 @@ class ControllerNode(CipNode):
         except DesignError as err:
             raise DesignError(f'no design for q_diag = {list(config.controller.q_diag)}, '
                               f'r = {config.controller.r} with this model.*: {err}') from err
-        law = make_controller(config.controller.controller_type, config.model,
-                              config.controller, config.dt_s)
-        state = self._last_state
-        if self.law is not None and state is not None:
-            law.align_integral(state, self._last_command)
-            u = law.output(state, law.integral_m_s)
-            if not (math.isfinite(law.integral_m_s) and math.isfinite(u)):
-                raise DesignError(f'the bumpless transfer to this design gives an integral '
-                                  f'state of {law.integral_m_s!r} m s and u = {u!r} m/s^2')
+        state = self._last_state if self.law is not None else None
+        law = transferred(config.controller.controller_type, config.model, config.controller,
+                          config.dt_s, state, self._last_command)
         gains = {'gains.k': [float(v) for v in surface.lqr.k],
                  'gains.c': [float(v) for v in surface.c]}
         return Setup(law, key, gains, limits)
 
     def _apply(self, config: Config, setup: Setup) -> None:
         self.supervisor.set_limits(setup.limits)
-        self._timing(config)
+        self.set_input_limits(config)
         last = self._state_watchdog.last_ns
         self._state_watchdog = Watchdog(config.safety.state_timeout_s)
         self._state_watchdog.last_ns = last
@@ -145,17 +137,13 @@ class ControllerNode(CipNode):
             f'{[round(v, 4) for v in setup.gains["gains.c"]]}, alpha = '
             f'{config.controller.alpha}')
 
-    def _timing(self, config: Config) -> None:
-        self._max_age_ns = int(round(config.safety.max_input_age_s * 1e9))
-        self._max_future_ns = int(round(config.safety.max_future_s * 1e9))
-
     # Per sample ----------------------------------------------------------------------
     def _on_state(self, msg: JointState) -> None:
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         try:
             state = conv.msg_to_state(msg)
             check_stamp_order(stamp_ns, self._last_state_stamp_ns)
-            self._check_time(stamp_ns)
+            self.check_input_time(stamp_ns)
         except MessageError as err:
             self.log.reject('state estimate', err)
             return
@@ -189,14 +177,6 @@ class ControllerNode(CipNode):
         self.pub.publish(self._last_msg)
         self.monitor.output(stamp_ns)
 
-    def _check_time(self, stamp_ns: int) -> None:
-        if self.realtime:
-            now = time.time_ns()
-            check_sample_age(stamp_ns, now, self._max_age_ns)
-            check_not_future(stamp_ns, now, self._max_future_ns)
-        else:
-            check_not_future(stamp_ns, self.get_clock().now().nanoseconds, self._max_future_ns)
-
     # Arming --------------------------------------------------------------------------
     def _arm_on_first_state(self, state: PlantState) -> None:
         self._arm_on_start = False
@@ -208,7 +188,7 @@ class ControllerNode(CipNode):
             self.supervisor.reason = f'not armed on start: {message}'
             self.get_logger().warning(f'not armed on start ({message}); arm through '
                                       f'{self.resolve_service_name("~/arm")}')
-            self._publish_status()
+            self.publish_status()
 
     def _tripped(self) -> None:
         self.get_logger().error(f'tripped: {self.supervisor.reason}; no commands until '
@@ -217,11 +197,7 @@ class ControllerNode(CipNode):
 
     def _arm_state_changed(self) -> None:
         self.armed_pub.publish(conv.armed_to_msg(self.supervisor.armed))
-        self._publish_status()
-
-    def _publish_status(self) -> None:
-        if self.diagnostics is not None:
-            self.diagnostics.publish()
+        self.publish_status()
 
     def enter_safe_state(self, reason: str) -> None:
         """A fault trips the controller: no commands until re-armed."""

@@ -14,8 +14,7 @@ whole diagnostics period.
 
 from __future__ import annotations
 
-import time
-from typing import Any, NamedTuple
+from typing import Any
 
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import JointState
@@ -25,7 +24,7 @@ from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.records import EncoderCounts
-from cip_ros.core.safety import check_not_future, check_sample_age, check_stamp_order
+from cip_ros.core.safety import check_stamp_order
 from cip_ros.core.sensors import Encoders
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import input_health, NodeStatus
@@ -33,14 +32,6 @@ from cip_ros.nodes.encoder_sources import open_source
 from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import JOINT_POSITIONS
-
-
-class Setup(NamedTuple):
-    """What a configuration of the encoder driver needs, built before it is accepted."""
-
-    encoders: Encoders
-    max_age_ns: int
-    max_future_ns: int
 
 
 class EncoderDriver(CipNode):
@@ -61,12 +52,12 @@ class EncoderDriver(CipNode):
                                   self._on_reject)
 
     @staticmethod
-    def _prepare(config: Config) -> Setup:
-        return Setup(Encoders(config.encoder), int(round(config.safety.max_input_age_s * 1e9)),
-                     int(round(config.safety.max_future_s * 1e9)))
+    def _prepare(config: Config) -> Encoders:
+        return Encoders(config.encoder)
 
-    def _apply(self, config: Config, setup: Setup) -> None:
-        self.encoders, self._max_age_ns, self._max_future_ns = setup
+    def _apply(self, config: Config, encoders: Encoders) -> None:
+        self.encoders = encoders
+        self.set_input_limits(config)
 
     def _on_counts(self, stamp: Time, counts: EncoderCounts) -> None:
         if self.fault is not None:
@@ -74,13 +65,7 @@ class EncoderDriver(CipNode):
         stamp_ns = conv.stamp_to_ns(stamp)
         try:
             check_stamp_order(stamp_ns, self._last_stamp_ns)
-            if self.realtime:
-                now = time.time_ns()
-                check_sample_age(stamp_ns, now, self._max_age_ns)
-                check_not_future(stamp_ns, now, self._max_future_ns)
-            else:
-                check_not_future(stamp_ns, self.get_clock().now().nanoseconds,
-                                 self._max_future_ns)
+            self.check_input_time(stamp_ns)
             positions = self.encoders.to_positions(counts)
         except MessageError as err:
             self._on_reject(err)

@@ -39,9 +39,7 @@ from cip_ros.nodes.diagnostics import NodeStatus
 from cip_ros.nodes.logs import RateLimit
 from cip_ros.nodes.qos import INPUT_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
 from cip_ros.nodes.spin import spin_nodes
-from cip_ros.sim.cycles import CycleCounter
-from cip_ros.sim.pacing import HoldGate, LockstepPacer, TickMeter
-from cip_ros.sim.rig import SimulatedRig
+from cip_ros.sim.session import SimSession
 from cip_ros.topics import ENCODER_COUNTS, PUSH, STEPPER_COMMAND, TRUE_STATE
 
 MISSED_WARN_FRACTION = 0.05
@@ -64,23 +62,12 @@ class PlantSim(CipNode):
         super().__init__(**kwargs)
         self.params = self.declare_config(self._prepare, fixed=True)
         config, scenario = self.params.config, self.params.prepared
-        self.lockstep = config.mode == 'lockstep'
-        duration = config.sim.duration_s or scenario.duration_s
-        self.samples = -1 if duration < 0 else int(round(duration * config.sample_rate_hz)) + 1
-        self.dt_ns = int(round(1e9 / config.sample_rate_hz))
-        self.rig = SimulatedRig(config, scenario)
-        self.cycles = CycleCounter(int(0.5 * config.sample_rate_hz))
-        self.ticks = TickMeter(self.dt_ns)
-        self.pacer = LockstepPacer(config.sim.resend_timeout_s, config.safety.stall_timeout_s)
-        self.gate = HoldGate(config.sim.hold_until_reply)
+        self.session = SimSession(config, scenario)
+        self.rig, self.cycles, self.gate = self.session.rig, self.session.cycles, \
+            self.session.gate
+        self.lockstep = self.session.lockstep
         self.pushes = RateLimit(PUSH_RATE_HZ, burst=5)
         self.finished: Future[bool] = Future()
-        self.stalled = False
-        self.started = False
-        self._stamp_ns = 0
-        self._newest: tuple[int, float, int] | None = None  # stamp, rate, total
-        self._received = 0
-        self._applied_received = 0
         self._truth_msg: JointState | None = None
         self._counts_msg: JointState | None = None
         self.counts_pub = self.create_publisher(JointState, ENCODER_COUNTS.name,
@@ -94,26 +81,31 @@ class PlantSim(CipNode):
             self._timer = self.every(LOCKSTEP_WATCH_PERIOD_S, self._lockstep_watch)
         else:
             self._timer = self.every(config.dt_s, self._realtime_tick, resettable=True)
-        self.get_logger().info(
-            f'{config.mode} plant, scenario {scenario.name}, '
-            f'{"unbounded" if self.samples < 0 else self.samples} samples at '
-            f'{config.sample_rate_hz:g} Hz')
+        samples = self.session.samples
+        self.get_logger().info(f'{config.mode} plant, scenario {scenario.name}, '
+                               f'{"unbounded" if samples < 0 else samples} samples at '
+                               f'{config.sample_rate_hz:g} Hz')
 
     @staticmethod
     def _prepare(config: Config) -> Scenario:
         return get_scenario(config.scenario, config.scenario_file or None)
 
-    # Both modes -------------------------------------------------------------------------
+    @property
+    def samples(self) -> int:
+        """Samples of the run (-1: until stopped)."""
+        return self.session.samples
+
+    # Publishing ---------------------------------------------------------------------
     def _ready(self) -> bool:
         wanted = self.params.config.sim.wait_for_subscribers
         return self.counts_pub.get_subscription_count() >= wanted and self.count_publishers(
             self.resolve_topic_name(STEPPER_COMMAND.name)) >= 1
 
     def _publish_sample(self, resend: bool = False) -> None:
-        stamp = conv.ns_to_stamp(self._stamp_ns)
+        stamp = conv.ns_to_stamp(self.session.stamp_ns)
         if self.lockstep:
             self.clock_pub.publish(Clock(clock=stamp))
-            self.pacer.sent(time.monotonic_ns(), resend)
+            self.session.pacer.sent(time.monotonic_ns(), resend)
         self._publish_counts(stamp)  # the loop's input first, then the analysis topic
         self._truth_msg = conv.state_to_msg(self.rig.state, stamp, self._truth_msg)
         self.truth_pub.publish(self._truth_msg)
@@ -134,15 +126,20 @@ class PlantSim(CipNode):
                 self.diagnostics.publish()
             self.finished.set_result(ok)
 
-    def _done(self) -> bool:
+    def _end_if_done(self) -> bool:
+        if not self.session.done():
+            return False
         if self.rig.fault is not None:
             self._finish(False, f'simulation fault: {self.rig.fault}; the run ends')
-            return True
-        if self.samples >= 0 and self.rig.plant.sample >= self.samples - 1:
+        else:
             self._finish(True, self.summary())
-            return True
-        return False
+        return True
 
+    def enter_safe_state(self, reason: str) -> None:
+        """A fault of the simulation: stop it and end the run with an error."""
+        self._finish(False, f'the simulation stops: {reason}')
+
+    # Inputs -------------------------------------------------------------------------
     def _on_push(self, data: bytes) -> None:
         if not self.pushes.allow():
             return
@@ -162,104 +159,68 @@ class PlantSim(CipNode):
             return
         stamp = conv.stamp_to_ns(msg.header.stamp)
         if not self.lockstep:
-            if self.cycles.reply_arrived(stamp, time.time_ns()):
-                self.gate.answered = True
+            if self.session.realtime_command(stamp, rate, total, time.time_ns()):
                 self.monitor.output(stamp)
-            self._newest = (stamp, rate, total)
-            self._received += 1
             return
-        if not self.started or stamp != self._stamp_ns or self.finished.done():
-            return  # a stale or repeated reply
-        if self._done():
+        if self.finished.done() or self._end_if_done():
             return
         try:
-            self.rig.check_command(rate, total)
+            advanced = self.session.lockstep_command(stamp, rate, total)
         except MessageError as err:
             self.log.reject('stepper command', err)
             return
-        self.rig.apply(rate, total)
-        self.cycles.applied_in_lockstep()
-        self.monitor.output(stamp)
-        self._stamp_ns = self.rig.plant.sample * self.dt_ns
-        self._publish_sample()
+        if advanced:
+            self.monitor.output(stamp)
+            self._publish_sample()
 
-    def enter_safe_state(self, reason: str) -> None:
-        """A fault of the simulation: stop it and end the run with an error."""
-        self._finish(False, f'the simulation stops: {reason}')
-
-    # Lock-step ------------------------------------------------------------------------
+    # Timers -------------------------------------------------------------------------
     def _lockstep_watch(self) -> None:
-        if not self.started:
+        session = self.session
+        if not session.started:
             if self._ready():
-                self.started = True
+                session.lockstep_start()
                 self._publish_sample()
             return
         if self.finished.done():
             return
         now = time.monotonic_ns()
-        due = self.pacer.due(now, self.cycles.applied > 0)
+        due = session.lockstep_due(now)
         if due == 'stall':
-            self.stalled = True
             self._finish(False, f'loop stalled at sample {self.rig.plant.sample}: no stepper '
-                                f'command for {self.pacer.waited_s(now):.3f} s > '
+                                f'command for {session.pacer.waited_s(now):.3f} s > '
                                 f'safety.stall_timeout_s (a tripped or disarmed controller, or '
                                 f'a node down); ending the run')
         elif due == 'resend':
             self.log.warning('resend', lambda: (
                 f'no command for sample {self.rig.plant.sample} after '
-                f'{self.pacer.waited_s(now):.3f} s: resending'))
+                f'{session.pacer.waited_s(now):.3f} s: resending'))
             self._publish_sample(resend=True)
 
-    # Real time --------------------------------------------------------------------------
     def _realtime_tick(self) -> None:
-        now_ns = self.get_clock().now().nanoseconds
-        if not self.started:
-            if not self._ready():
-                return
-            if not self.gate.open:
-                if self.gate.due(now_ns):
-                    self._stamp_ns = now_ns
-                    self.cycles.sample(now_ns)
-                    self._publish_counts(conv.ns_to_stamp(now_ns))
-                return
-            self.started = True
-        else:
-            self.ticks.tick(now_ns)
-            if self._done():
-                return
-            self._step()
-            if self.ticks.overrun(now_ns, self._stamp_ns):
+        if not self.session.started and not self._ready():
+            return
+        tick = self.session.realtime_tick(self.get_clock().now().nanoseconds)
+        if tick.kind == 'held':
+            self._publish_counts(conv.ns_to_stamp(tick.stamp_ns))
+        elif tick.kind == 'done':
+            self._end_if_done()
+        elif tick.kind == 'sample':
+            if tick.rejected is not None:
+                self.log.reject('stepper command', tick.rejected)
+            for event in tick.events:
+                self._pulse_event(event)
+            if tick.restart_timer:
                 self._timer.reset()
-        self._stamp_ns = now_ns
-        self.cycles.sample(now_ns)
-        self._publish_sample()
-
-    def _step(self) -> None:
-        """One cycle at the newest command since the last tick, or without one."""
-        newest = self._newest
-        received = self._received - self._applied_received
-        self._applied_received = self._received
-        if received and newest is not None:
-            try:
-                self.rig.check_command(newest[1], newest[2])
-            except MessageError as err:
-                self.log.reject('stepper command', err)
-            else:
-                self.cycles.cycle(newest[0], self._stamp_ns, received)
-                self.rig.apply(newest[1], newest[2])
-                return
-        self.cycles.cycle(None, self._stamp_ns, 0)
-        for event in self.rig.coast():
-            self._pulse_event(event)
+            self._publish_sample()
 
     def _pulse_event(self, event: str) -> None:
         pulses = self.rig.pulses
         if event == 'ramp':
             self.get_logger().warning(
                 f'no stepper command for {pulses.silent_samples} samples '
-                f'({pulses.silent_samples * self.dt_ns * 1e-9:.3f} s of simulated time) >= '
-                f'safety.pulse_timeout_s: the pulse generator ramps the cart to a stop from '
-                f'{abs(pulses.velocity_m_s):.3f} m/s')
+                f'({pulses.silent_samples * self.session.dt_ns * 1e-9:.3f} s of simulated '
+                f'time) >= safety.pulse_timeout_s: the pulse generator ramps the cart to a stop '
+                f'from {abs(pulses.velocity_m_s):.3f} m/s')
         elif event == 'stopped':
             self.get_logger().warning('pulse generator: cart stopped, no stepper command')
             if self.diagnostics is not None:
@@ -271,24 +232,16 @@ class PlantSim(CipNode):
 
     def summary(self) -> str:
         """The closing log line: samples, cycles applied / missed, end-to-end latency."""
-        st = self.cycle_statistics()
-        text = (f'finished {self.rig.plant.sample + 1} samples: {st["applied"]} commands '
-                f'applied, {st["missed"]} missed')
-        if not self.lockstep:
-            text += (f' ({st["in_time"]} in their own cycle, {st["late"]} late, '
-                     f'{st["superseded"]} superseded); end-to-end latency median '
-                     f'{st["latency_median_ms"]:.3f} ms, p99 {st["latency_p99_ms"]:.3f} ms '
-                     f'over {st["replies"]} replies; held {self.gate.held} samples before '
-                     f'the start')
-        return text
+        return self.cycles.summary(self.rig.plant.sample + 1, not self.lockstep, self.gate.held)
 
     # Diagnostics ----------------------------------------------------------------------
     def health(self) -> NodeStatus:
         """Running, holding or finished; WARN on missed cycles, ERROR on a stall or end stop."""
-        missed, ticks = self.cycles.window()
-        mode = self.params.config.mode
+        cycles = self.cycles.values()
+        missed, ticks = cycles[2][1], cycles[3][1]
+        mode, rig = self.params.config.mode, self.rig
         level, message = Health.OK, f'{mode}: running'
-        if not self.started:
+        if not self.session.started:
             message = (f'{mode}: holding the pendulum until the loop answers'
                        if self.gate.held else f'{mode}: waiting for the graph')
         elif self.finished.done():
@@ -297,34 +250,21 @@ class PlantSim(CipNode):
             level = Health.WARN
             message = f'realtime: the loop missed {missed} of {ticks} samples in the last period'
             self.get_logger().warning(f'{message} (no stepper command in time)')
-        if self.stalled:
+        if self.session.stalled:
+            level, message = Health.ERROR, f'lockstep: loop stalled at sample {rig.plant.sample}'
+        if rig.end_stop_hits:
             level = Health.ERROR
-            message = f'lockstep: loop stalled at sample {self.rig.plant.sample}'
-        if self.rig.end_stop_hits:
-            level = Health.ERROR
-            message = f'cart reached the end stop ({self.rig.end_stop_hits} samples)'
-        if self.rig.fault is not None:
-            level, message = Health.ERROR, f'simulation fault: {self.rig.fault}'
-        return level, message, self._values(missed, ticks)
-
-    def _values(self, missed: int, ticks: int) -> list[tuple[str, Any]]:
-        c, state = self.cycles, self.rig.state
-        return [
-            ('mode', self.params.config.mode), ('sample', self.rig.plant.sample),
-            ('applied_samples', c.applied), ('missed_samples', c.missed),
-            ('missed_last_period', missed), ('samples_last_period', ticks),
-            ('in_time_samples', c.in_time), ('late_commands', c.late),
-            ('superseded_commands', c.superseded), ('unsolicited_commands', c.unsolicited),
-            ('overruns', self.ticks.overruns),
-            ('longest_tick_interval_last_period_ms', round(self.ticks.window(), 3)),
-            ('longest_tick_interval_ms', round(self.ticks.longest_ns * 1e-6, 3)),
-            ('paused_ms', round(self.ticks.paused_ns * 1e-6, 3)),
-            ('resent_samples', self.pacer.resent), ('held_samples', self.gate.held),
-            ('pulse_timeout_samples', self.rig.pulses.ramp_samples),
-            ('stalled', self.stalled), ('end_stop_hits', self.rig.end_stop_hits),
-            ('dropped_pushes', self.pushes.dropped),
-            ('cart_position_m', state[0]), ('pendulum_angle_rad', state[2]),
-            ('dropped_samples', c.missed)]
+            message = f'cart reached the end stop ({rig.end_stop_hits} samples)'
+        if rig.fault is not None:
+            level, message = Health.ERROR, f'simulation fault: {rig.fault}'
+        return level, message, [
+            ('mode', mode), ('sample', rig.plant.sample), *cycles,
+            *self.session.ticks.values(), ('resent_samples', self.session.pacer.resent),
+            ('held_samples', self.gate.held), ('pulse_timeout_samples', rig.pulses.ramp_samples),
+            ('stalled', self.session.stalled),
+            ('end_stop_hits', rig.end_stop_hits), ('dropped_pushes', self.pushes.dropped),
+            ('cart_position_m', rig.state[0]), ('pendulum_angle_rad', rig.state[2]),
+            ('dropped_samples', self.cycles.missed)]
 
 
 def main(args: list[str] | None = None) -> int:

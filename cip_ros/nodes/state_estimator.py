@@ -16,7 +16,6 @@ whole diagnostics period.
 
 from __future__ import annotations
 
-import time
 from typing import Any, NamedTuple
 
 from builtin_interfaces.msg import Time
@@ -29,7 +28,7 @@ from cip_ros.core.errors import MessageError
 from cip_ros.core.estimation import DifferenceEstimator, KalmanEstimator, make_estimator
 from cip_ros.core.health import Health
 from cip_ros.core.records import JointPositions
-from cip_ros.core.safety import check_not_future, check_sample_age, check_stamp_order
+from cip_ros.core.safety import check_not_future, check_stamp_order
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import input_health, NodeStatus
 from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
@@ -45,8 +44,6 @@ class Setup(NamedTuple):
     estimator: Estimator
     design_key: tuple[Any, ...]
     waits_for_input: bool
-    max_age_ns: int
-    max_future_ns: int
 
 
 class StateEstimator(CipNode):
@@ -87,16 +84,14 @@ class StateEstimator(CipNode):
                                        config.dt_s)
         sync = config.estimator.input_sync
         waits = (config.mode == 'lockstep') if sync == 'auto' else sync == 'wait'
-        return Setup(estimator, key, waits, int(round(config.safety.max_input_age_s * 1e9)),
-                     int(round(config.safety.max_future_s * 1e9)))
+        return Setup(estimator, key, waits)
 
     def _apply(self, config: Config, setup: Setup) -> None:
         if self.estimator is not None and setup.estimator is not self.estimator:
             self.get_logger().info('estimator redesigned; it re-initialises on the next sample')
         self.estimator = setup.estimator
         self.waits_for_input = setup.waits_for_input
-        self._max_age_ns = setup.max_age_ns
-        self._max_future_ns = setup.max_future_ns
+        self.set_input_limits(config)
 
     # Per sample ----------------------------------------------------------------------
     def _on_applied(self, msg: AccelStamped) -> None:
@@ -122,13 +117,7 @@ class StateEstimator(CipNode):
         try:
             positions = conv.msg_to_positions(msg)
             check_stamp_order(stamp_ns, self._last_stamp_ns)
-            if self.realtime:
-                now = time.time_ns()
-                check_sample_age(stamp_ns, now, self._max_age_ns)
-                check_not_future(stamp_ns, now, self._max_future_ns)
-            else:
-                check_not_future(stamp_ns, self.get_clock().now().nanoseconds,
-                                 self._max_future_ns)
+            self.check_input_time(stamp_ns)
         except MessageError as err:
             self.log.reject('joint positions', err)
             return

@@ -102,6 +102,15 @@ class CycleCounter:
         self._window_missed, self._window_applied = self.missed, self.applied
         return missed, cycles
 
+    def values(self) -> list[tuple[str, Any]]:
+        """The counts for /diagnostics, with those of the window since the last call."""
+        missed, cycles = self.window()
+        return [('applied_samples', self.applied), ('missed_samples', self.missed),
+                ('missed_last_period', missed), ('samples_last_period', cycles),
+                ('in_time_samples', self.in_time), ('late_commands', self.late),
+                ('superseded_commands', self.superseded),
+                ('unsolicited_commands', self.unsolicited)]
+
     def statistics(self) -> dict[str, Any]:
         """Cycles so far: applied (in time + late) and missed, with fractions and latency.
 
@@ -116,3 +125,15 @@ class CycleCounter:
                 'in_time_fraction': self.in_time / total if total else math.nan,
                 'latency_median_ms': self.latency.percentile_ns(50.0) * 1e-6,
                 'latency_p99_ms': self.latency.percentile_ns(99.0) * 1e-6}
+
+    def summary(self, samples: int, realtime: bool, held: int) -> str:
+        """The closing log line of a run: cycles applied and missed, end-to-end latency."""
+        st = self.statistics()
+        text = (f'finished {samples} samples: {st["applied"]} commands applied, '
+                f'{st["missed"]} missed')
+        if realtime:
+            text += (f' ({st["in_time"]} in their own cycle, {st["late"]} late, '
+                     f'{st["superseded"]} superseded); end-to-end latency median '
+                     f'{st["latency_median_ms"]:.3f} ms, p99 {st["latency_p99_ms"]:.3f} ms '
+                     f'over {st["replies"]} replies; held {held} samples before the start')
+        return text

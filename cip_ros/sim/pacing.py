@@ -64,6 +64,13 @@ class TickMeter:
         longest, self.longest_in_window_ns = self.longest_in_window_ns, 0
         return longest * 1e-6
 
+    def values(self) -> list[tuple[str, float | int]]:
+        """Overruns, the longest intervals and the pauses, for /diagnostics (ms)."""
+        return [('overruns', self.overruns),
+                ('longest_tick_interval_last_period_ms', round(self.window(), 3)),
+                ('longest_tick_interval_ms', round(self.longest_ns * 1e-6, 3)),
+                ('paused_ms', round(self.paused_ns * 1e-6, 3))]
+
 
 class LockstepPacer:
     """Resend and stall rules of a lock-step run (steady clock, ns)."""

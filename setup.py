@@ -18,6 +18,8 @@ EXECUTABLES = {
     'experiment': 'cip_ros.tools.experiment:main',
     'analyze': 'cip_ros.tools.analyze:main',
     'repair': 'cip_ros.bags.repair:main',
+    'reference': 'cip_ros.tools.reference:main',
+    'virtual_rig': 'cip_ros.device.virtual_rig:main',
 }
 
 setup(
@@ -30,8 +32,13 @@ setup(
         (f'share/{PACKAGE}', ['package.xml']),
         (f'share/{PACKAGE}/config', glob('config/*.yaml')),
         (f'share/{PACKAGE}/launch', glob('launch/*.launch.py')),
+        (f'share/{PACKAGE}/urdf', glob('urdf/*.urdf')),
+        (f'share/{PACKAGE}/rviz', glob('rviz/*.rviz')),
     ],
     install_requires=['setuptools'],
+    # colcon test runs pytest only when the package names it as its test extra
+    # (ament/ament_package#157); tests_require would break colcon's setuptools pin.
+    extras_require={'test': ['pytest']},
     zip_safe=False,
     maintainer='cip_ros maintainers',
     maintainer_email='cip_ros@example.org',

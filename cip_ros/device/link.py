@@ -1,0 +1,399 @@
+"""The host end of the device link: a serial port (pyserial) with a reader thread.
+
+``SerialLink`` opens the port exclusively, flushes what the port buffered before, and
+starts a reader thread that reads whatever is available, splits the stream on 0x00
+(:class:`~cip_ros.device.codec.FrameBuffer`), decodes every frame and hands
+``(host_rx_ns, message)`` to a callback or a bounded queue. Trouble is never raised in
+the thread: a bad frame is counted by its class; a lost port (read error, closed
+device), a silent device (no STATE for ``stale_after_ms``) and a CRC storm (at least
+``storm_errors`` bad frames within ``storm_window_ms``) are reported as
+:class:`LinkEvent` items in the same stream, in order with the messages.
+
+``send`` numbers every frame with the link's own sequence counter (one per direction,
+as the protocol says) and returns the number and the host time of the write, which a
+caller needs to match the ACK or NAK and to feed the clock mapping.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+import logging
+import threading
+import time
+from typing import Any, NamedTuple
+
+import serial  # type: ignore[import-untyped]
+
+from cip_ros.device.codec import decode, encode, FrameBuffer
+from cip_ros.device.errors import (
+    CrcError,
+    FieldError,
+    FramingError,
+    LengthError,
+    LinkError,
+    ProtocolError,
+    UnknownTypeError,
+    VersionError,
+)
+from cip_ros.device.protocol import Message, PROTOCOL_VERSION, State, wrap_u32
+from cip_ros.device.sequence import SequenceTracker
+
+ClockNs = Callable[[], int]
+_LOG = logging.getLogger(__name__)
+
+
+class LinkEvent(NamedTuple):
+    """Something the reader thread noticed about the link itself."""
+
+    kind: str
+    """``lost`` (the thread ends), ``stale``, ``resumed``, ``crc_storm``, ``version``."""
+    detail: str
+
+
+Item = tuple[int, Message | LinkEvent]
+"""``(host_rx_ns, message or event)``."""
+
+
+class LinkCounters(NamedTuple):
+    """Counters of a link since it was opened."""
+
+    bytes_rx: int
+    frames_rx: int
+    states_rx: int
+    crc_errors: int
+    framing_errors: int
+    version_errors: int
+    unknown_types: int
+    length_errors: int
+    field_errors: int
+    overlong: int
+    stale_partials: int
+    seq_gaps: int
+    frames_lost: int
+    duplicates: int
+    reordered: int
+    queue_dropped: int
+    frames_tx: int
+    bytes_tx: int
+    write_errors: int
+    callback_errors: int
+
+    @property
+    def bad_frames(self) -> int:
+        """Frames refused by the decoder, of every class."""
+        return (self.crc_errors + self.framing_errors + self.version_errors +
+                self.unknown_types + self.length_errors + self.field_errors + self.overlong)
+
+
+class Sent(NamedTuple):
+    """What ``send`` wrote."""
+
+    seq: int
+    host_tx_ns: int
+
+
+def _open_serial(port: str, baudrate: int, timeout_s: float,
+                 write_timeout_s: float) -> Any:
+    return serial.Serial(port=port, baudrate=baudrate, timeout=timeout_s,
+                         write_timeout=write_timeout_s, exclusive=True)
+
+
+class SerialLink:
+    """A serial port speaking the device protocol, read by a thread.
+
+    Parameters
+    ----------
+    port : str
+        Device path (``/dev/ttyACM0``, a pseudo-terminal's slave, ...).
+    baudrate : int
+        Line rate; ignored by USB CDC ACM devices and pseudo-terminals.
+    clock_ns : callable
+        The host clock that stamps received frames and writes (default monotonic).
+    on_item : callable, optional
+        Called in the reader thread with ``(host_rx_ns, item)``; without it items go
+        to a queue read with :meth:`get`.
+    queue_size : int
+        Items kept when nobody reads; the oldest are dropped and counted.
+    stale_after_ms : float
+        Report ``stale`` when no STATE has arrived for this long (0: never).
+    storm_errors, storm_window_ms : int, float
+        Report ``crc_storm`` when this many bad frames arrive within the window.
+    read_timeout_s : float
+        Longest blocking read; bounds how late ``stale`` is noticed and ``close`` waits.
+    write_timeout_s : float
+        A write that cannot complete within this raises :class:`LinkError`.
+    open_serial : callable, optional
+        ``(port, baudrate, timeout_s, write_timeout_s) -> serial.Serial``-like object.
+    """
+
+    def __init__(self, port: str, *, baudrate: int = 1_000_000,
+                 clock_ns: ClockNs = time.monotonic_ns,
+                 on_item: Callable[[int, Message | LinkEvent], None] | None = None,
+                 queue_size: int = 8192, stale_after_ms: float = 50.0,
+                 storm_errors: int = 20, storm_window_ms: float = 100.0,
+                 read_timeout_s: float = 0.005, write_timeout_s: float = 0.05,
+                 version: int = PROTOCOL_VERSION,
+                 open_serial: Callable[[str, int, float, float], Any] | None = None) -> None:
+        if queue_size <= 0:
+            raise ValueError(f'queue_size = {queue_size} must be > 0')
+        if stale_after_ms < 0.0 or storm_window_ms <= 0.0 or storm_errors <= 0:
+            raise ValueError(f'stale_after_ms = {stale_after_ms} must be >= 0, '
+                             f'storm_window_ms = {storm_window_ms} > 0 and storm_errors = '
+                             f'{storm_errors} > 0')
+        self.port = port
+        self.baudrate = baudrate
+        self.clock_ns = clock_ns
+        self._on_item = on_item
+        self._stale_ns = int(stale_after_ms * 1e6)
+        self._storm_errors = storm_errors
+        self._storm_ns = int(storm_window_ms * 1e6)
+        self._read_timeout_s = read_timeout_s
+        self._write_timeout_s = write_timeout_s
+        self._version = version
+        self._open = open_serial or _open_serial
+        self._serial: Any = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._items: deque[Item] = deque(maxlen=queue_size)
+        self._ready = threading.Condition()
+        self._write_lock = threading.Lock()
+        self._tx_seq = 0
+        self.lost_reason: str | None = None
+        self._reset_counters()
+
+    def _reset_counters(self) -> None:
+        self._bytes_rx = self._frames_rx = self._states_rx = 0
+        self._crc = self._framing = self._version_err = self._unknown = 0
+        self._length = self._field = self._queue_dropped = 0
+        self._frames_tx = self._bytes_tx = self._write_errors = self._callback_errors = 0
+        self._buffer = FrameBuffer()
+        self._sequence = SequenceTracker()
+        self._error_times: deque[int] = deque()
+        self._storm = False
+        self._last_state_ns = 0
+        self._stale = False
+
+    # -- lifecycle -----------------------------------------------------------------
+
+    @property
+    def is_open(self) -> bool:
+        """The port is open and the reader thread runs."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def open(self) -> None:
+        """Open the port exclusively, flush it, start the reader thread.
+
+        Raises
+        ------
+        LinkError
+            The port does not exist, is held by another process, or cannot be set up.
+        """
+        if self._serial is not None:
+            raise LinkError(f'{self.port} is already open')
+        try:
+            port = self._open(self.port, self.baudrate, self._read_timeout_s,
+                              self._write_timeout_s)
+            port.reset_input_buffer()
+        except (serial.SerialException, OSError, ValueError) as err:
+            raise LinkError(f'cannot open serial port {self.port}: {err}') from err
+        self._serial = port
+        self._reset_counters()
+        self.lost_reason = None
+        self._stop.clear()
+        self._last_state_ns = self.clock_ns()
+        try:  # a lone delimiter ends whatever a previous host left in the device's buffer
+            self._write_raw(b'\x00')
+        except LinkError:
+            self._serial = None
+            port.close()
+            raise
+        self._thread = threading.Thread(target=self._run, name=f'serial-link {self.port}',
+                                        daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the reader thread and close the port (idempotent)."""
+        self._stop.set()
+        port = self._serial
+        if port is not None:
+            try:
+                port.cancel_read()
+            except (serial.SerialException, OSError, AttributeError):
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if port is not None:
+            try:
+                port.close()
+            except (serial.SerialException, OSError):
+                pass
+        self._serial = None
+        with self._ready:
+            self._ready.notify_all()
+
+    def __enter__(self) -> SerialLink:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- writing -------------------------------------------------------------------
+
+    def next_seq(self) -> int:
+        """The sequence number the next ``send`` will use."""
+        return self._tx_seq
+
+    def send(self, message: Message) -> Sent:
+        """Encode ``message`` with the link's next sequence number and write it.
+
+        Raises
+        ------
+        LinkError
+            The port is closed, or the write failed or timed out.
+        FieldError
+            A field is out of its type's range (nothing is written).
+        """
+        with self._write_lock:
+            seq = self._tx_seq
+            frame = encode(message, seq, version=self._version)
+            sent_ns = self._write_raw(frame)
+            self._tx_seq = wrap_u32(seq + 1)
+            self._frames_tx += 1
+        return Sent(seq, sent_ns)
+
+    def _write_raw(self, data: bytes) -> int:
+        port = self._serial
+        if port is None:
+            raise LinkError(f'serial port {self.port} is not open')
+        try:
+            now = self.clock_ns()
+            port.write(data)
+        except (serial.SerialException, serial.SerialTimeoutException, OSError) as err:
+            self._write_errors += 1
+            raise LinkError(f'write to {self.port} failed: {err}') from err
+        self._bytes_tx += len(data)
+        return now
+
+    # -- reading -------------------------------------------------------------------
+
+    def get(self, timeout_s: float | None = None) -> Item | None:
+        """The oldest item, waiting up to ``timeout_s``; None on timeout or when closed."""
+        with self._ready:
+            if not self._items:
+                if not self.is_open and timeout_s is None:
+                    return None
+                self._ready.wait_for(lambda: bool(self._items) or not self.is_open,
+                                     timeout=timeout_s)
+            return self._items.popleft() if self._items else None
+
+    def drain(self) -> list[Item]:
+        """Every queued item, oldest first."""
+        with self._ready:
+            items = list(self._items)
+            self._items.clear()
+        return items
+
+    def _emit(self, rx_ns: int, item: Message | LinkEvent) -> None:
+        if self._on_item is not None:
+            try:
+                self._on_item(rx_ns, item)
+            except Exception:  # the reader thread must survive its callback
+                self._callback_errors += 1
+                if self._callback_errors == 1:
+                    _LOG.exception('serial link %s: the item callback raised; items still '
+                                   'flow, further errors are only counted', self.port)
+            return
+        with self._ready:
+            if len(self._items) == self._items.maxlen:
+                self._queue_dropped += 1
+            self._items.append((rx_ns, item))
+            self._ready.notify()
+
+    def _run(self) -> None:
+        port = self._serial
+        while not self._stop.is_set():
+            try:
+                waiting = port.in_waiting
+                data = port.read(waiting or 1)
+                now = self.clock_ns()
+                if data and not waiting:
+                    more = port.in_waiting
+                    if more:
+                        data += port.read(more)
+            except (serial.SerialException, OSError, TypeError, AttributeError) as err:
+                if not self._stop.is_set():
+                    self.lost_reason = f'read from {self.port} failed: {err}'
+                    self._emit(self.clock_ns(), LinkEvent('lost', self.lost_reason))
+                break
+            if data:
+                self._bytes_rx += len(data)
+                for frame in self._buffer.feed(data):
+                    self._frame(now, frame)
+            self._watch(now)
+        with self._ready:
+            self._ready.notify_all()
+
+    def _frame(self, now: int, frame: bytes) -> None:
+        try:
+            message = decode(frame, version=self._version)
+        except ProtocolError as err:
+            self._bad_frame(now, err)
+            return
+        self._frames_rx += 1
+        self._sequence.update(message.seq)
+        if type(message) is State:
+            self._states_rx += 1
+            self._last_state_ns = now
+            if self._stale:
+                self._stale = False
+                self._emit(now, LinkEvent('resumed', 'STATE frames arrive again'))
+        self._emit(now, message)
+
+    def _bad_frame(self, now: int, err: ProtocolError) -> None:
+        if isinstance(err, CrcError):
+            self._crc += 1
+        elif isinstance(err, FramingError):
+            self._framing += 1
+        elif isinstance(err, VersionError):
+            self._version_err += 1
+            if self._version_err == 1:
+                self._emit(now, LinkEvent('version', str(err)))
+        elif isinstance(err, UnknownTypeError):
+            self._unknown += 1
+        elif isinstance(err, LengthError):
+            self._length += 1
+        elif isinstance(err, FieldError):
+            self._field += 1
+        times = self._error_times
+        times.append(now)
+        while times and now - times[0] > self._storm_ns:
+            times.popleft()
+        if len(times) >= self._storm_errors and not self._storm:
+            self._storm = True
+            self._emit(now, LinkEvent('crc_storm', f'{len(times)} bad frames within '
+                                      f'{self._storm_ns / 1e6:g} ms, last: {err}'))
+
+    def _watch(self, now: int) -> None:
+        if self._storm:
+            times = self._error_times
+            while times and now - times[0] > self._storm_ns:
+                times.popleft()
+            if not times:
+                self._storm = False
+        if self._stale_ns and not self._stale and now - self._last_state_ns > self._stale_ns:
+            self._stale = True
+            self._emit(now, LinkEvent('stale', f'no STATE for '
+                                      f'{(now - self._last_state_ns) / 1e6:.1f} ms'))
+
+    def counters(self) -> LinkCounters:
+        """A snapshot of the counters."""
+        seq = self._sequence
+        return LinkCounters(
+            self._bytes_rx, self._frames_rx, self._states_rx, self._crc, self._framing,
+            self._version_err, self._unknown, self._length, self._field,
+            self._buffer.overlong, self._buffer.stale_partials, seq.gaps, seq.lost,
+            seq.duplicates, seq.reordered, self._queue_dropped, self._frames_tx,
+            self._bytes_tx, self._write_errors, self._callback_errors)

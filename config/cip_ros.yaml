@@ -54,6 +54,24 @@
       inertia_kg_m2: 0.0072442667
       # Viscous pivot damping k_d [N m s/rad]
       damping_n_m_s: 0.001
+    effects:
+      # Point mass at the pendulum tip (the paper's nuts), at 2 L from the pivot [kg]
+      tip_mass_kg: 0.0
+      # Coulomb friction torque of the pivot [N m]
+      coulomb_friction_n_m: 0.0
+      # First-order lag of the cart velocity behind the commanded step rate (belt compliance); 0 =
+      # none [s]
+      drive_lag_s: 0.0
+      # Force on the cart beyond which the stepper loses steps; 0 = never [N]
+      lost_steps_force_n: 0.0
+      # Samples between a command and the pulses it gives [samples]
+      actuation_delay_samples: 0
+      # Std of noise added to each encoder reading before quantisation [counts]
+      encoder_noise_counts: 0.0
+      # Std of the jitter of the encoder sampling instant [s]
+      sample_jitter_s: 0.0
+      # Seed of the noise and jitter (the same seed, the same run)
+      seed: 0
     encoder:
       # Cart encoder (RLC2HD) resolution [counts/m]
       cart_counts_per_m: 80000.0

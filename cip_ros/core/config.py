@@ -283,6 +283,34 @@ class RecorderConfig:
 
 
 @dataclass(frozen=True)
+class PlantEffects:
+    """What the paper's rig has and the model lacks, simulated by the plant (off by default).
+
+    Known to the simulated plant only, never to the controller or the estimator
+    (docs/rig_like.md). All zero: the plant is the model of eqs. (1)-(4) driven by the
+    stepper, as the paper's equations assume.
+    """
+
+    tip_mass_kg: float = param(0.0, 'kg', 'Point mass at the pendulum tip (the paper\'s nuts), '
+                               'at 2 L from the pivot', low=0.0, high=10.0)
+    coulomb_friction_n_m: float = param(0.0, 'N m', 'Coulomb friction torque of the pivot',
+                                        low=0.0, high=10.0)
+    drive_lag_s: float = param(0.0, 's', 'First-order lag of the cart velocity behind the '
+                               'commanded step rate (belt compliance); 0 = none', low=0.0,
+                               high=1.0)
+    lost_steps_force_n: float = param(0.0, 'N', 'Force on the cart beyond which the stepper '
+                                      'loses steps; 0 = never', low=0.0, high=10000.0)
+    actuation_delay_samples: int = param(0, 'samples', 'Samples between a command and the '
+                                         'pulses it gives', low=0, high=100)
+    encoder_noise_counts: float = param(0.0, 'counts', 'Std of noise added to each encoder '
+                                        'reading before quantisation', low=0.0, high=1000.0)
+    sample_jitter_s: float = param(0.0, 's', 'Std of the jitter of the encoder sampling instant',
+                                   low=0.0, high=0.001)
+    seed: int = param(0, '', 'Seed of the noise and jitter (the same seed, the same run)',
+                      low=0, high=2**31 - 1)
+
+
+@dataclass(frozen=True)
 class RigConfig:
     """The serial link to the rig's device (docs/device_protocol.md, docs/rig.md)."""
 
@@ -329,6 +357,7 @@ class Config:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     model: PhysicalParameters = field(default_factory=PhysicalParameters)
     plant: PhysicalParameters = field(default_factory=PhysicalParameters)
+    effects: PlantEffects = field(default_factory=PlantEffects)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     stepper: StepperConfig = field(default_factory=StepperConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -354,6 +383,7 @@ SECTIONS: dict[str, Section] = {
     'controller': Section('', ('controller',)),
     'model': Section('model.', ('controller', 'state_estimator')),
     'plant': Section('plant.', ('plant_sim',)),
+    'effects': Section('effects.', ('plant_sim',)),
     'encoder': Section('encoder.', ('plant_sim', 'encoder_driver', 'state_estimator',
                                     'rig_bridge')),
     'stepper': Section('stepper.', ('plant_sim', 'controller', 'stepper_driver',

@@ -81,6 +81,8 @@ def render_parameters() -> str:
         groups.setdefault(_section_of(spec), []).append(spec)
     titles = {'top': 'Run', 'controller': 'Controller (Table I)', 'model': 'model.*: what the '
               'controller and estimator believe', 'plant': 'plant.*: the simulated rig',
+              'effects': 'effects.*: what the simulated rig adds to the model (docs/rig_like.md)',
+              'rig': 'rig.*: the serial link to a rig (docs/rig.md)',
               'encoder': 'encoder.*', 'stepper': 'stepper.*', 'estimator': 'estimator.*',
               'safety': 'safety.* (docs/safety.md)', 'sim': 'sim.*: plant_sim',
               'recorder': 'recorder.* (docs/bags.md)'}

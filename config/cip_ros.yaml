@@ -55,20 +55,26 @@
       # Viscous pivot damping k_d [N m s/rad]
       damping_n_m_s: 0.001
     effects:
-      # Point mass at the pendulum tip (the paper's nuts), at 2 L from the pivot [kg]
+      # Point mass at the pendulum tip (the paper's nuts), at 2 L from the pivot: it moves the
+      # centre of mass and adds to the mass and the inertia [kg]
       tip_mass_kg: 0.0
-      # Coulomb friction torque of the pivot [N m]
+      # Coulomb friction torque of the pivot (on top of the viscous plant.damping_n_m_s); it also
+      # holds the pendulum at rest while gravity and the cart pull less [N m]
       coulomb_friction_n_m: 0.0
-      # First-order lag of the cart velocity behind the commanded step rate (belt compliance); 0 =
-      # none [s]
+      # Time constant of a first-order lag of the cart behind the motor (belt compliance); 0 = the
+      # cart moves with the issued microsteps [s]
       drive_lag_s: 0.0
-      # Force on the cart beyond which the stepper loses steps; 0 = never [N]
+      # Force on the cart (m_c a plus the pendulum's reaction) beyond which the motor slips: it
+      # follows the step rate only as fast as this force allows, the steps it misses are lost; 0 =
+      # never [N]
       lost_steps_force_n: 0.0
-      # Samples between a command and the pulses it gives [samples]
+      # Whole samples between a stepper command and the pulses it gives [samples]
       actuation_delay_samples: 0
-      # Std of noise added to each encoder reading before quantisation [counts]
-      encoder_noise_counts: 0.0
-      # Std of the jitter of the encoder sampling instant [s]
+      # Std of Gaussian noise added to the cart encoder position before quantisation [counts]
+      cart_noise_counts: 0.0
+      # Std of Gaussian noise added to the pendulum encoder angle before quantisation [counts]
+      pendulum_noise_counts: 0.0
+      # Std of the jitter of the encoder sampling instant (Gaussian, clipped to half a sample) [s]
       sample_jitter_s: 0.0
       # Seed of the noise and jitter (the same seed, the same run)
       seed: 0
@@ -173,13 +179,13 @@
       metadata_json: {}
       # Also record /diagnostics
       record_diagnostics: true
-      # Durability of the loop-topic subscriptions: transient_local also gets the samples published
-      # before the match completed, but matches only transient-local publishers; volatile matches
-      # any publisher
-      durability: transient_local
       # How long to wait for every recorded topic to have a publisher before recording
       # encoder/counts anyway [s]
       match_timeout_s: 10.0
+      # Once every recorded topic has its publisher, how long to wait before subscribing to
+      # encoder/counts (the plant waits for that subscription): the time the publishers take to see
+      # the recorder's subscriptions [s]
+      settle_s: 0.5
     rig:
       # Serial device of the rig (a USB CDC port, or the pty virtual_rig prints)
       port: /dev/ttyACM0

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-import py_compile
 import re
 import shutil
 import subprocess
@@ -36,8 +35,8 @@ from cip_ros.core.config import Config, load_config
 from cip_ros.core.design import design_sliding_surface
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
+from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 
-LOOP = ('encoder_driver', 'state_estimator', 'controller', 'stepper_driver')
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
 
 
@@ -165,12 +164,14 @@ def _observe(domain: int, until_exit: subprocess.Popen[bytes], timeout: float) -
 def test_five_processes_balance_in_lockstep(colcon_install: Path, tmp_path: Path,
                                             stabilization: Scenario) -> None:
     domain = fresh_domain_id()
-    common = ['--ros-args', '--params-file', PARAMS]
-    loop = [ros2_run(colcon_install, exe, [*common, '-p', 'use_sim_time:=true'], domain,
-                     tmp_path / f'{exe}.log') for exe in LOOP]
-    plant = ros2_run(colcon_install, 'plant_sim',
-                     [*common, '-p', 'sim.duration_s:=5.0', '-p', 'sim.wait_for_subscribers:=2'],
-                     domain, tmp_path / 'plant_sim.log')
+    # As the launch file starts them: the graph description's command lines.
+    graph = GraphArguments(params_file=PARAMS, extra={'sim.duration_s': 5.0,
+                                                      'sim.wait_for_subscribers': 2})
+    processes = {n.name: ros2_run(colcon_install, n.executable, ros_arguments(n, graph),
+                                  domain, tmp_path / f'{n.name}.log')
+                 for n in describe(graph)}
+    plant = processes.pop('plant_sim')
+    loop = list(processes.values())
     try:
         probe = _observe(domain, plant, timeout=180.0)
     finally:
@@ -197,13 +198,10 @@ def test_bad_parameter_file_exits_nonzero_with_reason(tmp_path: Path) -> None:
         assert 'alpha' in out.stderr + out.stdout and '1.5' in out.stderr + out.stdout
 
 
-def test_launch_file_names_installed_executables() -> None:
-    launch = ROOT / 'launch' / 'cip_ros.launch.py'
-    py_compile.compile(str(launch), doraise=True)
-    text = launch.read_text()
-    named = set(re.findall(r"executable='(\w+)'", text))
-    named |= set(re.findall(r"'(\w+)'", text.split('LOOP_EXECUTABLES = ')[1].split(')')[0]))
+def test_every_node_of_the_graph_is_an_installed_executable() -> None:
     setup = (ROOT / 'setup.py').read_text()
     installed = set(re.findall(r"^\s+'(\w+)': 'cip_ros\.", setup, flags=re.M))
-    assert {'plant_sim', *LOOP} <= named
-    assert named <= installed
+    for rig in (False, True):
+        for node in describe(GraphArguments(sim=not rig, record=True)):
+            assert node.executable in installed, node.executable
+            assert f"'{node.executable}': '{node.node_class.split(':')[0]}:main'" in setup

@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable, Sequence
 import dataclasses
-from pathlib import Path
 
 from graph_tools import (
     fresh_domain_id,
@@ -253,47 +252,49 @@ def test_realtime_plant_runs_each_interval_at_the_newest_command(
     assert 'end-to-end latency median' in plant.summary()
 
 
-@pytest.mark.parametrize('durability', ['transient_local', 'volatile'])
-def test_recorder_durability_decides_which_publishers_it_records(
-        tmp_path: Path, durability: str) -> None:
+def test_a_late_joining_tool_gets_live_data_only() -> None:
+    """Loop publishers are volatile: a subscriber that joins late gets no stale samples."""
     from rclpy.experimental.events_executor import EventsExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS
-    from cip_ros.nodes.recorder import Recorder
 
     with ros_context(private_domain_id()) as context:
         node = Node('publisher', namespace='/cip', context=context)
-        volatile = QoSProfile(depth=10, durability=DurabilityPolicy.VOLATILE)
-        # Ten samples from a loop publisher before the recorder subscribed (as when the
-        # publisher's side of the match lags), then ten from it and from a volatile
-        # publisher once both matched.
-        loop_pub = node.create_publisher(JointState, 'joint_states', LOOP_PUBLISHER_QOS)
-        other_pub = node.create_publisher(JointState, 'state_estimate', volatile)
-        for k in range(1, 11):
-            loop_pub.publish(conv.positions_to_msg(JointPositions(0.001 * k, 0.0),
-                                                   conv.ns_to_stamp(k)))
-        recorder = Recorder(context=context, namespace='/cip', parameter_overrides=[
-            Parameter('recorder.bag_path', value=str(tmp_path / 'bag')),
-            Parameter('recorder.durability', value=durability)])
+        pub = node.create_publisher(JointState, 'joint_states', LOOP_PUBLISHER_QOS)
+        early = Node('early', namespace='/cip', context=context)
+        early_seen: list[int] = []
+        early.create_subscription(JointState, 'joint_states',
+                                  lambda m: early_seen.append(conv.stamp_to_ns(m.header.stamp)),
+                                  QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         executor = EventsExecutor(context=context)
-        executor.add_node(recorder)
-        executor.add_node(node)
-        sub = recorder._subs[recorder.resolve_topic_name('joint_states')]
-        assert spin_until(executor, lambda: sub.get_publisher_count() == 1, 5.0)
-        spin_until(executor, lambda: other_pub.get_subscription_count() == 1, 2.0)
-        for k in range(11, 21):
-            msg = conv.positions_to_msg(JointPositions(0.001 * k, 0.0), conv.ns_to_stamp(k))
-            loop_pub.publish(msg)
-            other_pub.publish(msg)
-        spin_for(executor, 0.5)
-        counts = recorder.bag.message_counts
-        recorder.destroy_node()
-        node.destroy_node()
+        for n in (node, early):
+            executor.add_node(n)
+        assert spin_until(executor, lambda: pub.get_subscription_count() == 1, 5.0)
+        for k in range(1, 11):
+            pub.publish(conv.positions_to_msg(JointPositions(0.001 * k, 0.0), conv.ns_to_stamp(k)))
+        assert spin_until(executor, lambda: len(early_seen) == 10, 5.0)
+        # A tool joining now, asking for history the way `ros2 topic echo` adapts to a
+        # transient-local publisher, and one asking for none.
+        late = Node('late_tool', namespace='/cip', context=context)
+        seen: dict[str, list[int]] = {'transient_local': [], 'volatile': []}
+        for name, durability in (('transient_local', DurabilityPolicy.TRANSIENT_LOCAL),
+                                 ('volatile', DurabilityPolicy.VOLATILE)):
+            late.create_subscription(
+                JointState, 'joint_states',
+                lambda m, name=name: seen[name].append(conv.stamp_to_ns(m.header.stamp)),
+                QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=durability))
+        executor.add_node(late)
+        assert spin_until(executor, lambda: pub.get_subscription_count() == 2, 5.0)
+        spin_for(executor, 0.3)
+        for k in range(11, 14):
+            pub.publish(conv.positions_to_msg(JointPositions(0.001 * k, 0.0), conv.ns_to_stamp(k)))
+        spin_until(executor, lambda: len(seen['volatile']) == 3, 5.0)
+        spin_for(executor, 0.2)
+        for n in (node, early, late):
+            n.destroy_node()
         executor.shutdown()
-    joint_states, estimates = counts['/cip/joint_states'], counts['/cip/state_estimate']
-    if durability == 'transient_local':
-        # The publisher's history brings the early samples; a volatile one does not match.
-        assert (joint_states, estimates) == (20, 0)
-    else:
-        assert (joint_states, estimates) == (10, 10)
+    assert early_seen == list(range(1, 14))
+    assert seen['volatile'] == [11, 12, 13]   # live data only
+    assert seen['transient_local'] == []      # asks for a history nobody keeps: no match

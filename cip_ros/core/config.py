@@ -272,14 +272,13 @@ class RecorderConfig:
     metadata_json: str = param('{}', '', 'Run description stored in the bag (JSON object: '
                                'controller_type, alpha, scenario, mode, ...)')
     record_diagnostics: bool = param(True, '', 'Also record /diagnostics')
-    durability: str = param('transient_local', '', 'Durability of the loop-topic '
-                            'subscriptions: transient_local also gets the samples published '
-                            'before the match completed, but matches only transient-local '
-                            'publishers; volatile matches any publisher',
-                            choices=('transient_local', 'volatile'))
     match_timeout_s: float = param(10.0, 's', 'How long to wait for every recorded topic to '
                                    'have a publisher before recording encoder/counts anyway',
                                    low=0.0, high=3600.0)
+    settle_s: float = param(0.5, 's', 'Once every recorded topic has its publisher, how long to '
+                            'wait before subscribing to encoder/counts (the plant waits for that '
+                            'subscription): the time the publishers take to see the recorder\'s '
+                            'subscriptions', low=0.0, high=60.0)
 
 
 @dataclass(frozen=True)
@@ -288,24 +287,33 @@ class PlantEffects:
 
     Known to the simulated plant only, never to the controller or the estimator
     (docs/rig_like.md). All zero: the plant is the model of eqs. (1)-(4) driven by the
-    stepper, as the paper's equations assume.
+    stepper, as the paper's equations assume, to the last bit.
     """
 
     tip_mass_kg: float = param(0.0, 'kg', 'Point mass at the pendulum tip (the paper\'s nuts), '
-                               'at 2 L from the pivot', low=0.0, high=10.0)
-    coulomb_friction_n_m: float = param(0.0, 'N m', 'Coulomb friction torque of the pivot',
+                               'at 2 L from the pivot: it moves the centre of mass and adds to '
+                               'the mass and the inertia', low=0.0, high=10.0)
+    coulomb_friction_n_m: float = param(0.0, 'N m', 'Coulomb friction torque of the pivot (on top '
+                                        'of the viscous plant.damping_n_m_s); it also holds the '
+                                        'pendulum at rest while gravity and the cart pull less',
                                         low=0.0, high=10.0)
-    drive_lag_s: float = param(0.0, 's', 'First-order lag of the cart velocity behind the '
-                               'commanded step rate (belt compliance); 0 = none', low=0.0,
-                               high=1.0)
-    lost_steps_force_n: float = param(0.0, 'N', 'Force on the cart beyond which the stepper '
-                                      'loses steps; 0 = never', low=0.0, high=10000.0)
-    actuation_delay_samples: int = param(0, 'samples', 'Samples between a command and the '
-                                         'pulses it gives', low=0, high=100)
-    encoder_noise_counts: float = param(0.0, 'counts', 'Std of noise added to each encoder '
-                                        'reading before quantisation', low=0.0, high=1000.0)
-    sample_jitter_s: float = param(0.0, 's', 'Std of the jitter of the encoder sampling instant',
-                                   low=0.0, high=0.001)
+    drive_lag_s: float = param(0.0, 's', 'Time constant of a first-order lag of the cart behind '
+                               'the motor (belt compliance); 0 = the cart moves with the issued '
+                               'microsteps', low=0.0, high=1.0)
+    lost_steps_force_n: float = param(0.0, 'N', 'Force on the cart (m_c a plus the pendulum\'s '
+                                      'reaction) beyond which the motor slips: it follows the step '
+                                      'rate only as fast as this force allows, the steps it misses '
+                                      'are lost; 0 = never', low=0.0, high=10000.0)
+    actuation_delay_samples: int = param(0, 'samples', 'Whole samples between a stepper command '
+                                         'and the pulses it gives', low=0, high=100)
+    cart_noise_counts: float = param(0.0, 'counts', 'Std of Gaussian noise added to the cart '
+                                     'encoder position before quantisation', low=0.0,
+                                     high=1000.0)
+    pendulum_noise_counts: float = param(0.0, 'counts', 'Std of Gaussian noise added to the '
+                                         'pendulum encoder angle before quantisation', low=0.0,
+                                         high=1000.0)
+    sample_jitter_s: float = param(0.0, 's', 'Std of the jitter of the encoder sampling instant '
+                                   '(Gaussian, clipped to half a sample)', low=0.0, high=0.001)
     seed: int = param(0, '', 'Seed of the noise and jitter (the same seed, the same run)',
                       low=0, high=2**31 - 1)
 

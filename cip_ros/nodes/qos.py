@@ -1,11 +1,9 @@
-"""Quality of service of the graph's topics.
+"""Quality of service of the graph's topics (docs/transport.md).
 
 Loop subscribers keep only the newest sample, so a consumer that falls behind acts on
-the latest one and a volatile subscriber never receives a publisher's history. Loop
-publishers keep 1000 samples (1 s at 1 kHz) for the recorder: it asks for that history
-(transient local), so the samples published before a publisher discovered its
-subscription still reach the bag, and a reliable recorder that falls behind for a while
-gets every message retransmitted.
+the latest one. Loop publishers are volatile, so a tool that joins late gets live data
+only, and keep 1000 samples (1 s at 1 kHz) for reliable retransmission, so a recorder
+that falls behind for a while still gets every message.
 """
 
 from __future__ import annotations
@@ -14,13 +12,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 LOOP_PUBLISHER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                 history=HistoryPolicy.KEEP_LAST, depth=1000,
-                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
+                                durability=DurabilityPolicy.VOLATILE)
 LOOP_SUBSCRIBER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                  history=HistoryPolicy.KEEP_LAST, depth=1,
                                  durability=DurabilityPolicy.VOLATILE)
 RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                           history=HistoryPolicy.KEEP_LAST, depth=2000,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+                          durability=DurabilityPolicy.VOLATILE)
 DIAGNOSTICS_RECORDER_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                       history=HistoryPolicy.KEEP_LAST, depth=100,
                                       durability=DurabilityPolicy.VOLATILE)

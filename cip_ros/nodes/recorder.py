@@ -8,11 +8,12 @@ time. The bag is closed in ``destroy_node`` (complete on SIGINT/SIGTERM); chunks
 transactions are closed every ``recorder.flush_period_s``, bounding the loss after a
 SIGKILL (``repair`` makes the rest readable).
 
-The recorder subscribes to ``encoder/counts`` last, once its other subscriptions have
-matched their publishers: a plant waiting for two subscribers of its counts (the encoder
-driver and the recorder) starts only when every recorded topic is connected. The loop
-publishers are TRANSIENT_LOCAL with 1000 samples of history and the recorder asks for
-that history, so what it missed while a match completed arrives then.
+The recorder subscribes to ``encoder/counts`` last, ``recorder.settle_s`` after its other
+subscriptions have matched their publishers: a plant waiting for two subscribers of its
+counts (the encoder driver and the recorder) starts only when every recorded topic is
+connected, and the publishers, which see a match some ms after the recorder does, have
+seen it too. Nothing is missed at the start, and the loop publishers stay volatile, so a
+tool that joins late gets live data only.
 
 A bag that can no longer be written (a full disk, an I/O error) ends the recording, not
 the loop: the recorder stops writing, reports ERROR on /diagnostics and closes what it
@@ -29,7 +30,7 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
-from rclpy.qos import DurabilityPolicy, QoSProfile
+from rclpy.qos import QoSProfile
 from rclpy.subscription import Subscription
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -94,9 +95,6 @@ class Recorder(CipNode):
         self.bag.set_metadata(metadata)
         self._log_time: Callable[[], int] = (
             (lambda: self.get_clock().now().nanoseconds) if self.sim_time else time.time_ns)
-        self._loop_qos = RECORDER_QOS if config.durability == 'transient_local' else (
-            QoSProfile(reliability=RECORDER_QOS.reliability, history=RECORDER_QOS.history,
-                       depth=RECORDER_QOS.depth, durability=DurabilityPolicy.VOLATILE))
         topics = self._register_topics(config.record_diagnostics)
         gate = self.resolve_topic_name(ENCODER_COUNTS.name)
         self._subs: dict[str, Subscription[Any]] = {}
@@ -105,6 +103,7 @@ class Recorder(CipNode):
             if name != gate:
                 self._subscribe(name, msgtype)
         self._waited_since = time.monotonic_ns()
+        self._matched_at: int | None = None
         self._gate_timer = self.every(GATE_PERIOD_S, self._open_gate)
         self.every(FLUSH_TIMER_S, self._flush)
         self.start_diagnostics(self.params.config.diagnostics_period_s)
@@ -132,10 +131,9 @@ class Recorder(CipNode):
 
     def _subscribe(self, name: str, msgtype: str) -> None:
         write = self._writer(name)
-        # /diagnostics and /clock publishers are volatile: a transient-local reader would
-        # not match them.
+        # /diagnostics and /clock keep short queues of their own.
         qos: QoSProfile | int = DIAGNOSTICS_RECORDER_QOS if msgtype in (DIAGNOSTIC_ARRAY, CLOCK) \
-            else self._loop_qos
+            else RECORDER_QOS
         self._subs[name] = self.subscribe(MESSAGE_CLASSES[msgtype], name, write, qos, raw=True)
 
     def _writer(self, name: str) -> Callable[[bytes], None]:
@@ -176,12 +174,17 @@ class Recorder(CipNode):
             self._lost(reason)
 
     def _open_gate(self) -> None:
+        config, now = self.params.config.recorder, time.monotonic_ns()
         unmatched = [n for n, s in self._subs.items() if s.get_publisher_count() == 0
                      and n not in ('/diagnostics', '/clock')]
-        waited = (time.monotonic_ns() - self._waited_since) * 1e-9
-        if unmatched and waited < self.params.config.recorder.match_timeout_s:
+        waited = (now - self._waited_since) * 1e-9
+        if unmatched and waited < config.match_timeout_s:
             return
-        if unmatched:
+        if not unmatched:
+            self._matched_at = self._matched_at or now
+            if (now - self._matched_at) * 1e-9 < config.settle_s:
+                return
+        else:
             self.get_logger().warning(f'no publisher yet on {", ".join(unmatched)}; recording '
                                       f'anyway')
         self._gate_timer.cancel()

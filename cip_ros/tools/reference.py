@@ -2,7 +2,8 @@
 
 - docs/parameters.md from the one configuration (cip_ros.core.config);
 - docs/topics.md from the topic contract (cip_ros.topics);
-- config/cip_ros.yaml, the parameters file with every parameter at its default.
+- config/cip_ros.yaml, the parameters file with every parameter at its default;
+- config/sros2_policy.xml, the graph's SROS2 access-control policy.
 
     reference            # write them
     reference --check    # exit 1 and name the files that differ from the code
@@ -21,6 +22,7 @@ import textwrap
 from typing import Any
 
 from cip_ros.core.config import ALL_SPECS, Config, NODES, ParameterSpec, SECTIONS
+from cip_ros.graph.security import policy
 from cip_ros.topics import ALL_TOPICS, ARM, DISARM, NAMESPACE, resolve
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -158,6 +160,7 @@ PAGES: dict[str, Callable[[], str]] = {
     'docs/parameters.md': render_parameters,
     'docs/topics.md': render_topics,
     'config/cip_ros.yaml': render_params_file,
+    'config/sros2_policy.xml': policy,
 }
 
 

@@ -290,7 +290,7 @@ class PlantEffects:
     stepper, as the paper's equations assume, to the last bit.
     """
 
-    tip_mass_kg: float = param(0.0, 'kg', 'Point mass at the pendulum tip (the paper\'s nuts), '
+    tip_mass_kg: float = param(0.0, 'kg', "Point mass at the pendulum tip (the paper's nuts), "
                                'at 2 L from the pivot: it moves the centre of mass and adds to '
                                'the mass and the inertia', low=0.0, high=10.0)
     coulomb_friction_n_m: float = param(0.0, 'N m', 'Coulomb friction torque of the pivot (on top '
@@ -300,10 +300,10 @@ class PlantEffects:
     drive_lag_s: float = param(0.0, 's', 'Time constant of a first-order lag of the cart behind '
                                'the motor (belt compliance); 0 = the cart moves with the issued '
                                'microsteps', low=0.0, high=1.0)
-    lost_steps_force_n: float = param(0.0, 'N', 'Force on the cart (m_c a plus the pendulum\'s '
-                                      'reaction) beyond which the motor slips: it follows the step '
-                                      'rate only as fast as this force allows, the steps it misses '
-                                      'are lost; 0 = never', low=0.0, high=10000.0)
+    lost_steps_force_n: float = param(0.0, 'N', "Force on the cart (m_c a plus the pendulum's "
+                                      'reaction) beyond which the motor slips: it follows the '
+                                      'step rate only as fast as this force allows, the steps it '
+                                      'misses are lost; 0 = never', low=0.0, high=10000.0)
     actuation_delay_samples: int = param(0, 'samples', 'Whole samples between a stepper command '
                                          'and the pulses it gives', low=0, high=100)
     cart_noise_counts: float = param(0.0, 'counts', 'Std of Gaussian noise added to the cart '
@@ -338,6 +338,22 @@ class RigConfig:
     reply_timeout_s: float = param(0.5, 's', 'How long the bridge waits for the reply to a '
                                    'request (IDENTIFY, CONFIG, ARM, DISARM)', low=0.01,
                                    high=10.0)
+    end_stop_mode: str = param('stop', '', 'What the device does when the cart reaches an end '
+                               'stop (sent in CONFIG): stop: rate 0 and outputs off at once; '
+                               'ramp: the stop ramp, for rails with braking room beyond the '
+                               'switches', choices=('stop', 'ramp'))
+    rearm: bool = param(True, '', 'Arm the device again on the first stepper command after it '
+                        'disarmed itself on its command timeout, if that command starts from '
+                        'rest (false: only an activate arms it)')
+    direction_check_m: float = param(0.005, 'm', 'Cart travel (by the steps issued) over which '
+                                     'the bridge compares the motion of the calibrated cart '
+                                     'position with the steps: an opposite sign '
+                                     '(encoder.cart_sign or the driver direction wrong) or a '
+                                     'ratio outside 1/2 to 2 disarms the device', low=0.0005,
+                                     high=0.1)
+    handoff: str = param('task', '', 'How frames reach the executor from the serial reader '
+                         'thread: task: an executor task per burst of frames; timer: a queue '
+                         'drained at the sample rate', choices=('task', 'timer'))
 
 
 @dataclass(frozen=True)
@@ -685,8 +701,9 @@ def read_yaml(path: Path, what: str) -> Any:
         return yaml.safe_load(path.read_text())
     except OSError as err:
         raise ConfigError(f'cannot read {what} {path}: {err}') from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f'{what} {path} is not valid YAML: {err}') from err
+    except yaml.YAMLError as err:  # one line: the parser's message spans several
+        raise ConfigError(f'{what} {path} is not valid YAML: {" ".join(str(err).split())}') \
+            from err
 
 
 def load_config(path: str | Path, base: Config | None = None) -> Config:

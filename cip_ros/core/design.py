@@ -64,6 +64,15 @@ class SlidingSurfaceDesign:
     sliding_poles: NDArray[np.complex128]
 
 
+def _poles(poles: NDArray[np.complex128]) -> str:
+    """Poles for a one-line message, e.g. ``[-4.67+0.02j, 5.6e-20]`` (1/s)."""
+    return '[' + ', '.join(f'{complex(p):.3g}'.replace('+0j', '') for p in poles) + ']'
+
+
+def _one_line(err: Exception) -> str:
+    return ' '.join(str(err).split())
+
+
 def _check_stabilizable(a: NDArray[np.float64], b: NDArray[np.float64]) -> None:
     """PBH test on the eigenvalues with non-negative real part."""
     n = a.shape[0]
@@ -85,13 +94,13 @@ def design_ilqr(model: PhysicalParameters, tuning: ControllerConfig) -> IlqrDesi
         k, p, poles = control.lqr(a_g, b_g, q, r)
     except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as err:
         raise DesignError(f'LQR design failed for Q = diag{tuning.q_diag}, '
-                          f'R = {tuning.r}: {err}') from err
+                          f'R = {tuning.r}: {_one_line(err)}') from err
     k = np.asarray(k, dtype=float).ravel()
     p = np.asarray(p, dtype=float)
     residual = a_g.T @ p + p @ a_g + q - p @ b_g @ np.linalg.inv(r) @ b_g.T @ p
     poles = np.asarray(poles)
     if not np.all(np.isfinite(k)) or np.max(poles.real) >= 0.0:
-        raise DesignError(f'LQR design is not stabilizing: closed-loop poles {poles}')
+        raise DesignError(f'LQR design is not stabilizing: closed-loop poles {_poles(poles)}')
     return IlqrDesign(a_g, b_g, k, p, poles, float(np.max(np.abs(residual))))
 
 
@@ -112,6 +121,6 @@ def design_sliding_surface(model: PhysicalParameters,
     # Drop the eigenvalue of the off-surface direction (c is a left null vector).
     sliding = np.delete(eig, int(np.argmin(np.abs(eig))))
     if np.max(sliding.real) >= 0.0:
-        raise DesignError(f'sliding dynamics on s = 0 are not stable: poles {sliding}')
+        raise DesignError(f'sliding dynamics on s = 0 are not stable: poles {_poles(sliding)}')
     _LOG.debug('sliding surface c = %s, residual c A_g - k = %s', c, c_a - lqr.k)
     return SlidingSurfaceDesign(lqr, c, c_b, c_a, c_a - lqr.k, sliding)

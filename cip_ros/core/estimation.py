@@ -77,7 +77,7 @@ def design_kalman(model: PhysicalParameters, tuning: EstimatorConfig,
     try:
         gain, p, _ = control.dlqe(a_d, g_d, c, qn, rn)
     except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as err:
-        raise DesignError(f'Kalman design failed: {err}') from err
+        raise DesignError(f'Kalman design failed: {" ".join(str(err).split())}') from err
     p = np.asarray(p)
     m = p @ c.T @ np.linalg.inv(c @ p @ c.T + rn)
     return KalmanDesign(a_d, b_d, c, np.asarray(gain), m, p)

@@ -139,15 +139,16 @@ class NodeParameters(Generic[Prepared]):
         self._pending: tuple[Config, Prepared] | None = None
         given = overrides(node)
         self._warn_unknown(name, given)
+        mine = {k: convert(self._specs[k], v) for k, v in given.items() if k in self._specs}
+        who = f'node {node.get_fully_qualified_name()}'
         try:
-            self.config = from_flat({k: convert(self._specs[k], v) for k, v in given.items()
-                                     if k in self._specs})
-            self.prepared = prepare(self.config)
+            self.config = from_flat(mine)
         except CipError as err:
-            raise ConfigError(f'node {node.get_fully_qualified_name()}: {err}') from err
+            raise ConfigError(f'{who}: {err}') from err
+        try:
+            self.prepared = prepare(self.config)
         except Exception as err:  # a design that cannot be built is a start-up error too
-            raise ConfigError(f'node {node.get_fully_qualified_name()}: the configuration '
-                              f'cannot be built: {type(err).__name__}: {err}') from err
+            raise ConfigError(f'{who}: {_reason(err)}{_given(mine)}') from err
         node.add_pre_set_parameters_callback(self._convert)
         node.add_on_set_parameters_callback(self._validate)
         flat = to_flat(self.config)
@@ -196,14 +197,18 @@ class NodeParameters(Generic[Prepared]):
             for key, value in changes.items():
                 check_value(self._specs[key], value)
             config = from_flat(changes, self.config)
+        except CipError as err:
+            return self._reject(str(err))
+        try:
             prepared = self._prepare(config)
         except Exception as err:  # any failure to build the change rejects it
-            reason = str(err) if isinstance(err, CipError) else \
-                f'the change cannot be applied: {type(err).__name__}: {err}'
-            self._node.get_logger().warning(f'rejected parameter change: {reason}')
-            return SetParametersResult(successful=False, reason=reason)
+            return self._reject(f'{_reason(err)}{_given(changes)}')
         self._pending = (config, prepared)
         return SetParametersResult(successful=True)
+
+    def _reject(self, reason: str) -> SetParametersResult:
+        self._node.get_logger().warning(f'rejected parameter change: {reason}')
+        return SetParametersResult(successful=False, reason=reason)
 
     def _applied(self, params: Sequence[Parameter[Any]]) -> None:
         pending, self._pending = self._pending, None
@@ -220,3 +225,19 @@ class NodeParameters(Generic[Prepared]):
             self._node.set_parameters([Parameter(k, value=v) for k, v in values.items()])
         finally:
             self._internal = False
+
+
+def _reason(err: Exception) -> str:
+    """An exception as one line; a bug's exception type is named."""
+    text = ' '.join(str(err).split())
+    return text if isinstance(err, CipError) else \
+        f'the configuration cannot be built: {type(err).__name__}: {text}'
+
+
+def _given(values: dict[str, Any]) -> str:
+    """The parameters that made a configuration, for a rejection that names no single one."""
+    if not values:
+        return ''
+    shown = ', '.join(f'{k} = {v!r}' for k, v in list(values.items())[:6])
+    more = ', ...' if len(values) > 6 else ''
+    return f' (given: {shown}{more})'

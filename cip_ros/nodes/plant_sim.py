@@ -61,8 +61,7 @@ class PlantSim(CipNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.params = self.declare_config(self._prepare, fixed=True)
-        config, scenario = self.params.config, self.params.prepared
-        self.session = SimSession(config, scenario)
+        config, (scenario, self.session) = self.params.config, self.params.prepared
         self.rig, self.cycles, self.gate = self.session.rig, self.session.cycles, \
             self.session.gate
         self.lockstep = self.session.lockstep
@@ -87,8 +86,9 @@ class PlantSim(CipNode):
                                f'{config.sample_rate_hz:g} Hz')
 
     @staticmethod
-    def _prepare(config: Config) -> Scenario:
-        return get_scenario(config.scenario, config.scenario_file or None)
+    def _prepare(config: Config) -> tuple[Scenario, SimSession]:
+        scenario = get_scenario(config.scenario, config.scenario_file or None)
+        return scenario, SimSession(config, scenario)
 
     @property
     def samples(self) -> int:

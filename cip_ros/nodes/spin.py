@@ -106,8 +106,12 @@ class StopRequest:
         self.requested = True
 
     @contextlib.contextmanager
-    def installed(self) -> Iterator[StopRequest]:
-        """Install the handlers in the main thread for the block (restored after)."""
+    def installed(self, keep: bool = False) -> Iterator[StopRequest]:
+        """Install the handlers in the main thread for the block.
+
+        They are restored after it unless ``keep``: an executable keeps them to its end,
+        so a signal that comes while it exits is one more request to stop, not a kill.
+        """
         if threading.current_thread() is not threading.main_thread():
             yield self
             return
@@ -115,8 +119,9 @@ class StopRequest:
         try:
             yield self
         finally:
-            for s, handler in saved.items():
-                signal.signal(s, handler)
+            if not keep:
+                for s, handler in saved.items():
+                    signal.signal(s, handler)
 
 
 def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
@@ -138,7 +143,8 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         print(f'[FATAL] {err}', file=sys.stderr)
         return EXIT_CONFIG
     stop = StopRequest()
-    with transport_chosen(os.environ, fresh_process) as (level, transport), stop.installed():
+    with transport_chosen(os.environ, fresh_process) as (level, transport), \
+            stop.installed(keep=fresh_process):
         try:
             rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         except Exception as err:  # rcl refuses the command line (RCLError)

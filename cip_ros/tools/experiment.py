@@ -39,6 +39,7 @@ from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
 from cip_ros.nodes.spin import spin_nodes
+from cip_ros.tools.arguments import duration, MAX_GRAPH_DURATION_S
 
 
 @dataclass(frozen=True)
@@ -236,7 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--out', default='reports/latest', help='report directory')
     parser.add_argument('--params', help='ROS parameters file (default: config/cip_ros.yaml)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
-    parser.add_argument('--duration', type=float, help='shorten every run (s)')
+    parser.add_argument('--duration', type=duration(MAX_GRAPH_DURATION_S),
+                        help='shorten (or lengthen) every run (s)')
     parser.add_argument('--progress', type=float, default=5.0,
                         help='seconds between progress lines')
     return parser

@@ -21,6 +21,7 @@ from cip_ros.core.errors import CipError
 from cip_ros.core.paper import paper_row
 from cip_ros.core.runner import run_closed_loop, SENSOR_MODES, with_controller
 from cip_ros.core.scenarios import config_dir, load_scenarios
+from cip_ros.tools.arguments import duration, MAX_OFFLINE_DURATION_S
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help='quantised encoders + estimator, or the ideal true state')
     parser.add_argument('--config', help='ROS parameters file (default: config/cip_ros.yaml)')
     parser.add_argument('--scenarios', help='scenarios file (default: config/scenarios.yaml)')
-    parser.add_argument('--duration', type=float, help='override the scenario length (s)')
+    parser.add_argument('--duration', type=duration(MAX_OFFLINE_DURATION_S),
+                        help=f'override the scenario length (s, at most '
+                             f'{MAX_OFFLINE_DURATION_S:g})')
     parser.add_argument('--json', action='store_true', help='print the metrics as JSON')
     return parser
 

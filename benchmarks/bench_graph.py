@@ -29,10 +29,10 @@ import time
 
 from rclpy.node import Node
 
-from cip_ros.nodes.spin import spin_nodes
+from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.sim_graph import compose, plant_finished
+from cip_ros.nodes.spin import spin_nodes
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
@@ -93,16 +93,22 @@ def proc_cpu_s(pids: list[int]) -> float:
 
 
 def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float]:
-    """Five processes in real time; figures from the plant's closing log line."""
+    """Five processes in real time, started as the launch file starts them.
+
+    Each process gets the command line of the graph description; the figures come from
+    the plant's closing log line.
+    """
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
     bindir = Path(sys.executable).parent
-    common = ['--ros-args', '--params-file', PARAMS]
-    procs = [subprocess.Popen([str(bindir / exe), *common], env=env,
-                              stdout=(logdir / f'{exe}.log').open('wb'),
+    args = GraphArguments(params_file=PARAMS, mode='realtime',
+                          extra={'sim.duration_s': seconds})
+    launches = {n.name: n for n in describe(args)}
+    procs = [subprocess.Popen([str(bindir / exe), *ros_arguments(launches[exe], args)],
+                              env=env, stdout=(logdir / f'{exe}.log').open('wb'),
                               stderr=subprocess.STDOUT) for exe in LOOP]
     plant_log = logdir / 'plant_sim.log'
-    plant = subprocess.Popen([str(bindir / 'plant_sim'), *common, '-p', 'mode:=realtime',
-                              '-p', f'sim.duration_s:={seconds}'], env=env,
+    plant = subprocess.Popen([str(bindir / 'plant_sim'),
+                              *ros_arguments(launches['plant_sim'], args)], env=env,
                              stdout=plant_log.open('wb'), stderr=subprocess.STDOUT)
     pids = [p.pid for p in (*procs, plant)]
     # Measure CPU over the middle of the run (after start-up and discovery).

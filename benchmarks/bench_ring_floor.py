@@ -1,6 +1,7 @@
 """The floor of the five-process real-time loop: the same ring with do-nothing nodes.
 
     .venv/bin/python benchmarks/bench_ring_floor.py [--runs 3] [--seconds 10]
+        [--layout processes|composed] [--lockstep]
 
 A source node publishes a stamped sensor_msgs/JointState on a 1 kHz wall timer; four
 relay nodes pass it on, each as soon as it arrives (one topic per hop, the loop's QoS
@@ -12,7 +13,10 @@ work taken out, so no node code can do better than it does.
 Figures, with the same meaning as in bench_graph.py: ``applied`` = fraction of timer
 ticks that found a reply newer than the previous tick's; latency = source stamp ->
 reply back at the source; CPU cores summed over the processes. ``--layout composed``
-runs the five nodes in one process on one executor, for comparison.
+runs the five nodes in one process on one executor, for comparison. ``--lockstep``
+runs the composed ring as fast as it goes instead: the source sends the next message as
+soon as the reply to the last one is back, and the figure is steps per second (the
+floor of the lock-step graph, which waits for each sample's command the same way).
 """
 
 from __future__ import annotations
@@ -120,6 +124,53 @@ def _figures(source: Source, cpu_cores: float) -> dict[str, float]:
             'cpu_cores': cpu_cores}
 
 
+class LockstepSource(Node):
+    """Sends hop 0 again as soon as the reply to the last one is back; counts the steps."""
+
+    def __init__(self, seconds: float) -> None:
+        super().__init__('source')
+        self._pub = self.create_publisher(JointState, _topic(1), LOOP_PUBLISHER_QOS)
+        self.create_subscription(JointState, _topic(0), self._on_reply, LOOP_SUBSCRIBER_QOS)
+        self._msg = JointState(name=['cart', 'pendulum'], position=[0.0, 0.0])
+        self._seconds = seconds
+        self.steps = 0
+        self.t0 = self.t1 = self.cpu0 = self.cpu1 = 0.0
+        self.done = False
+        self._kick = self.create_timer(0.05, self._start)
+
+    def _start(self) -> None:
+        if self._pub.get_subscription_count() >= 1:
+            self._kick.cancel()
+            self.t0, self.cpu0 = time.perf_counter(), time.process_time()
+            self._send()
+
+    def _send(self) -> None:
+        self._msg.header.stamp.nanosec = self.steps % 1_000_000_000
+        self._pub.publish(self._msg)
+
+    def _on_reply(self, msg: JointState) -> None:
+        self.steps += 1
+        if time.perf_counter() - self.t0 >= self._seconds:
+            self.t1, self.cpu1 = time.perf_counter(), time.process_time()
+            self.done = True
+            return
+        self._send()
+
+
+def run_lockstep(seconds: float) -> dict[str, float]:
+    """The composed ring, each step sent when the last one is back."""
+    rclpy.init()
+    try:
+        source = LockstepSource(seconds)
+        _spin([source, *(Relay(i) for i in range(1, HOPS))], source)
+        wall = source.t1 - source.t0
+        return {'steps_per_s': source.steps / wall,
+                'speed_x_at_1kHz': source.steps / wall / RATE_HZ,
+                'cpu_us_per_step': (source.cpu1 - source.cpu0) / source.steps * 1e6}
+    finally:
+        rclpy.try_shutdown()
+
+
 def run_composed(seconds: float) -> dict[str, float]:
     rclpy.init()
     try:
@@ -162,6 +213,8 @@ def main() -> None:
     parser.add_argument('--runs', type=int, default=3)
     parser.add_argument('--seconds', type=float, default=10.0)
     parser.add_argument('--layout', choices=('processes', 'composed'), default='processes')
+    parser.add_argument('--lockstep', action='store_true',
+                        help='composed, as fast as it goes (steps per second)')
     parser.add_argument('--role', type=int, help=argparse.SUPPRESS)  # a relay process
     args = parser.parse_args()
     level, transport = choose_transport(os.environ)
@@ -175,10 +228,11 @@ def main() -> None:
             rclpy.try_shutdown()
         return
     os.environ['ROS_DOMAIN_ID'] = str(90 + os.getpid() % 10)
-    run = run_processes if args.layout == 'processes' else run_composed
+    run = run_lockstep if args.lockstep else \
+        run_processes if args.layout == 'processes' else run_composed
     rows = [run(args.seconds) for _ in range(args.runs)]
-    print(f'ring of {HOPS} do-nothing nodes, {args.layout}, {args.seconds:g} s at '
-          f'{RATE_HZ:g} Hz')
+    how = 'composed, lock-step' if args.lockstep else f'{args.layout}, {RATE_HZ:g} Hz'
+    print(f'ring of {HOPS} do-nothing nodes, {how}, {args.seconds:g} s')
     for key in rows[0]:
         values = [r[key] for r in rows]
         print(f'  {key}: {", ".join(f"{v:.4g}" for v in values)}; '

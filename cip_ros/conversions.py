@@ -1,10 +1,13 @@
 """The one seam between ROS messages and core records.
 
-No other module builds or reads loop messages field by field. Writers take an
-optional message to fill in place (a node reuses one per topic: building a message
-costs several times more than filling one, at 1 kHz on every hop). Readers validate
-what they receive (joint names, array lengths, finite values) and raise
-MessageError with the reason, so a node can reject and count a bad sample.
+No other module builds or reads loop messages field by field. The nodes move loop
+messages as CDR bytes (raw subscriptions, ``publish(bytes)``): the ``*In`` readers and
+``*Out`` writers wrap ``cip_ros.wire``, which reads and patches the bytes at the
+offsets of each topic's fixed layout, several times cheaper than rclpy's message
+objects at 1 kHz on every hop. Readers validate what they receive (joint names, array
+lengths, finite values, whole counts) and raise MessageError with the reason, so a
+node can reject and count a bad sample. The ``*_to_msg`` builders make the same
+messages as objects, for tests, tools and the writers' templates.
 
 Besides the loop messages it builds the /diagnostics array from the nodes' health
 reports, reads the simulated pendulum push, and fills std_srvs/Trigger responses.
@@ -19,11 +22,13 @@ import struct
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import serialize_message
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
+from cip_ros import wire
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
@@ -37,8 +42,6 @@ from cip_ros.topics import (
 )
 
 JOINTS = [CART_JOINT, PENDULUM_JOINT]
-_STAMP_LE = struct.Struct('<iI')
-_STAMP_BE = struct.Struct('>iI')
 _DOUBLE_LE = struct.Struct('<d')
 _DOUBLE_BE = struct.Struct('>d')
 ENCODERS = [CART_ENCODER, PENDULUM_ENCODER]
@@ -49,135 +52,201 @@ def stamp_to_ns(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def stamp_of_cdr(data: bytes) -> int:
-    """``header.stamp`` (ns) of a serialised stamped message, without deserialising it.
-
-    CDR starts with a 4-byte encapsulation header (byte 1 is 1 for little endian), then
-    the header's stamp: int32 sec, uint32 nanosec.
-    """
-    sec, nanosec = _STAMP_LE.unpack_from(data, 4) if data[1] == 1 else \
-        _STAMP_BE.unpack_from(data, 4)
-    return int(sec) * 1_000_000_000 + int(nanosec)
-
-
-def joint_state_from_cdr(data: bytes) -> JointState:
-    """A serialised JointState (as a raw subscription hands it) as a message."""
-    message: JointState = deserialize_message(data, JointState)
-    return message
-
-
 def ns_to_stamp(ns: int) -> Time:
     """Integer nanoseconds to builtin_interfaces/Time."""
     sec, nanosec = divmod(int(ns), 1_000_000_000)
     return Time(sec=sec, nanosec=nanosec)
 
 
+def stamp_of_cdr(data: bytes) -> int:
+    """``header.stamp`` (ns) of a serialised stamped message, without deserialising it."""
+    return wire.leading_stamp_ns(data)
+
+
+# Loop messages as objects (tests, tools and the rare publisher build them) -----------
 def _joint_state(stamp: Time, names: list[str], position: Sequence[float],
-                 velocity: Sequence[float] = (), msg: JointState | None = None) -> JointState:
-    if msg is None:
-        msg = JointState()
-        msg.name = names
+                 velocity: Sequence[float] = ()) -> JointState:
+    msg = JointState(name=names)
     msg.header.stamp = stamp
     msg.position = [float(v) for v in position]
     msg.velocity = [float(v) for v in velocity]
     return msg
 
 
-def _values(msg: JointState, names: list[str], field: str, what: str) -> list[float]:
-    if list(msg.name) != names:
-        raise MessageError(f'{what}: joint names {list(msg.name)} are not {names}')
-    values = [float(v) for v in getattr(msg, field)]
-    if len(values) != len(names):
-        raise MessageError(f'{what}: {field} has {len(values)} entries, needs {len(names)}')
-    if not all(math.isfinite(v) for v in values):
-        raise MessageError(f'{what}: {field} {values} is not finite')
-    return values
-
-
-def counts_to_msg(counts: EncoderCounts, stamp: Time,
-                  msg: JointState | None = None) -> JointState:
+def counts_to_msg(counts: EncoderCounts, stamp: Time) -> JointState:
     """Raw encoder counts as JointState (position in counts)."""
-    return _joint_state(stamp, ENCODERS, counts, msg=msg)
+    return _joint_state(stamp, ENCODERS, counts)
 
 
-def msg_to_counts(msg: JointState) -> EncoderCounts:
-    """JointState of raw counts to EncoderCounts; counts must be whole numbers."""
-    values = _values(msg, ENCODERS, 'position', 'encoder counts')
-    if any(v != round(v) for v in values):
-        raise MessageError(f'encoder counts {values} are not whole numbers')
-    return EncoderCounts(int(values[0]), int(values[1]))
-
-
-def positions_to_msg(positions: JointPositions, stamp: Time,
-                     msg: JointState | None = None) -> JointState:
+def positions_to_msg(positions: JointPositions, stamp: Time) -> JointState:
     """Measured joint positions (m, rad) as JointState."""
-    return _joint_state(stamp, JOINTS, positions, msg=msg)
+    return _joint_state(stamp, JOINTS, positions)
 
 
-def msg_to_positions(msg: JointState) -> JointPositions:
-    """JointState of measured positions to JointPositions."""
-    return JointPositions(*_values(msg, JOINTS, 'position', 'joint positions'))
-
-
-def state_to_msg(state: PlantState, stamp: Time, msg: JointState | None = None) -> JointState:
+def state_to_msg(state: PlantState, stamp: Time) -> JointState:
     """Full state as JointState: positions (m, rad) and velocities (m/s, rad/s)."""
-    return _joint_state(stamp, JOINTS, (state[0], state[2]), (state[1], state[3]), msg=msg)
+    return _joint_state(stamp, JOINTS, (state[0], state[2]), (state[1], state[3]))
 
 
-def msg_to_state(msg: JointState) -> PlantState:
-    """JointState with positions and velocities to PlantState."""
-    p = _values(msg, JOINTS, 'position', 'state')
-    v = _values(msg, JOINTS, 'velocity', 'state')
-    return PlantState(p[0], v[0], p[1], v[1])
-
-
-def accel_to_msg(acceleration_m_s2: float, stamp: Time,
-                 msg: AccelStamped | None = None) -> AccelStamped:
+def accel_to_msg(acceleration_m_s2: float, stamp: Time) -> AccelStamped:
     """A cart acceleration (m/s^2) as AccelStamped (accel.linear.x, in the rail's frame)."""
-    if msg is None:
-        msg = AccelStamped()
-        msg.header.frame_id = RAIL_FRAME
+    msg = AccelStamped()
+    msg.header.frame_id = RAIL_FRAME
     msg.header.stamp = stamp
     msg.accel.linear.x = float(acceleration_m_s2)
     return msg
 
 
-def msg_to_accel(msg: AccelStamped) -> float:
-    """AccelStamped to the cart acceleration (m/s^2); must be finite."""
-    value = float(msg.accel.linear.x)
-    if not math.isfinite(value):
-        raise MessageError(f'acceleration {value!r} m/s^2 is not finite')
-    return value
-
-
-def stepper_to_msg(command: StepperCommand, stamp: Time,
-                   msg: JointState | None = None) -> JointState:
+def stepper_to_msg(command: StepperCommand, stamp: Time) -> JointState:
     """Stepper pulses as JointState: total microsteps, step rate (microsteps/s)."""
     return _joint_state(stamp, [STEPPER_JOINT], (float(command.total_microsteps),),
-                        (command.step_rate_hz,), msg=msg)
+                        (command.step_rate_hz,))
 
 
-def msg_to_stepper(msg: JointState) -> tuple[float, int]:
-    """JointState of stepper pulses to (step rate in Hz, total microsteps)."""
-    position = _values(msg, [STEPPER_JOINT], 'position', 'stepper command')
-    rate = _values(msg, [STEPPER_JOINT], 'velocity', 'stepper command')
-    if position[0] != round(position[0]):
-        raise MessageError(f'stepper total {position[0]} is not a whole number of microsteps')
-    return rate[0], int(position[0])
+# Loop messages on the wire (what the nodes publish and read) -------------------------
+class CountsIn:
+    """Reads raw encoder counts (``encoder/counts``); counts must be whole numbers."""
+
+    def __init__(self) -> None:
+        self._wire = wire.LayoutReader(wire.JOINT_STATE, ('position',), 'encoder counts',
+                                       tuple(ENCODERS))
+
+    def read(self, data: bytes) -> tuple[int, EncoderCounts]:
+        """Stamp (ns) and counts; MessageError for a malformed or impossible message."""
+        stamp_ns, (cart, pendulum) = self._wire.read(data)
+        if cart != round(cart) or pendulum != round(pendulum):
+            raise MessageError(f'encoder counts {[cart, pendulum]} are not whole numbers')
+        return stamp_ns, EncoderCounts(int(cart), int(pendulum))
 
 
-def stepper_outputs(command: StepperCommand, disturbance_m_s2: float, stamp: Time,
-                    reuse: tuple[AccelStamped, AccelStamped, JointState] | None = None
-                    ) -> tuple[AccelStamped, AccelStamped, JointState]:
-    """The stepper driver's three outputs for one sample.
+class PositionsIn:
+    """Reads measured joint positions (``joint_states``)."""
 
-    The applied acceleration, the injected disturbance and the pulses, filled into
-    ``reuse`` when given.
-    """
-    applied, injected, pulses = reuse or (None, None, None)
-    return (accel_to_msg(command.applied_acceleration_m_s2, stamp, applied),
-            accel_to_msg(disturbance_m_s2, stamp, injected),
-            stepper_to_msg(command, stamp, pulses))
+    def __init__(self) -> None:
+        self._wire = wire.LayoutReader(wire.JOINT_STATE, ('position',), 'joint positions',
+                                       tuple(JOINTS))
+
+    def read(self, data: bytes) -> tuple[int, JointPositions]:
+        """Stamp (ns) and positions (m, rad)."""
+        stamp_ns, numbers = self._wire.read(data)
+        return stamp_ns, JointPositions(*numbers)
+
+
+class StateIn:
+    """Reads a full state (``state_estimate``, ``ground_truth/state``)."""
+
+    def __init__(self) -> None:
+        self._wire = wire.LayoutReader(wire.JOINT_STATE, ('position', 'velocity'), 'state',
+                                       tuple(JOINTS))
+
+    def read(self, data: bytes) -> tuple[int, PlantState]:
+        """Stamp (ns) and state (m, m/s, rad, rad/s)."""
+        stamp_ns, (x, theta, v, omega) = self._wire.read(data)
+        return stamp_ns, PlantState(x, v, theta, omega)
+
+
+class AccelIn:
+    """Reads a cart acceleration (``command``, ``stepper/applied_acceleration``)."""
+
+    def __init__(self, what: str = 'acceleration') -> None:
+        self._wire = wire.LayoutReader(wire.ACCEL_STAMPED, ('linear',), what)
+
+    def read(self, data: bytes) -> tuple[int, float]:
+        """Stamp (ns) and accel.linear.x (m/s^2)."""
+        stamp_ns, numbers = self._wire.read(data)
+        return stamp_ns, numbers[0]
+
+
+class StepperIn:
+    """Reads stepper pulses (``stepper/command``); the total must be whole microsteps."""
+
+    def __init__(self) -> None:
+        self._wire = wire.LayoutReader(wire.JOINT_STATE, ('position', 'velocity'),
+                                       'stepper command', (STEPPER_JOINT,))
+
+    def read(self, data: bytes) -> tuple[int, float, int]:
+        """Stamp (ns), step rate (microsteps/s) and total microsteps issued."""
+        stamp_ns, (total, rate) = self._wire.read(data)
+        if total != round(total):
+            raise MessageError(f'stepper total {total} is not a whole number of microsteps')
+        return stamp_ns, rate, int(total)
+
+
+_ZERO = Time()
+
+
+class CountsOut:
+    """Serialised ``encoder/counts`` messages."""
+
+    def __init__(self) -> None:
+        self._template = wire.Template(serialize_message(counts_to_msg(
+            EncoderCounts(0, 0), _ZERO)), wire.JOINT_STATE, ('position',))
+
+    def write(self, counts: EncoderCounts, stamp_ns: int) -> bytes:
+        """The message for ``counts`` stamped ``stamp_ns``."""
+        return self._template.fill(stamp_ns, counts[0], counts[1])
+
+
+class PositionsOut:
+    """Serialised ``joint_states`` messages."""
+
+    def __init__(self) -> None:
+        self._template = wire.Template(serialize_message(positions_to_msg(
+            JointPositions(0.0, 0.0), _ZERO)), wire.JOINT_STATE, ('position',))
+
+    def write(self, positions: JointPositions, stamp_ns: int) -> bytes:
+        """The message for ``positions`` stamped ``stamp_ns``."""
+        return self._template.fill(stamp_ns, positions[0], positions[1])
+
+
+class StateOut:
+    """Serialised full-state messages (``state_estimate``, ``ground_truth/state``)."""
+
+    def __init__(self) -> None:
+        self._template = wire.Template(serialize_message(state_to_msg(
+            PlantState(0.0, 0.0, 0.0, 0.0), _ZERO)), wire.JOINT_STATE,
+            ('position', 'velocity'))
+
+    def write(self, state: PlantState, stamp_ns: int) -> bytes:
+        """The message for ``state`` stamped ``stamp_ns``."""
+        return self._template.fill(stamp_ns, state[0], state[2], state[1], state[3])
+
+
+class AccelOut:
+    """Serialised cart accelerations (AccelStamped in the rail's frame)."""
+
+    def __init__(self) -> None:
+        self._template = wire.Template(serialize_message(accel_to_msg(0.0, _ZERO)),
+                                       wire.ACCEL_STAMPED, ('linear',))
+
+    def write(self, acceleration_m_s2: float, stamp_ns: int) -> bytes:
+        """The message for ``acceleration_m_s2`` stamped ``stamp_ns``."""
+        return self._template.fill(stamp_ns, acceleration_m_s2)
+
+
+class StepperOut:
+    """Serialised ``stepper/command`` messages."""
+
+    def __init__(self) -> None:
+        self._template = wire.Template(serialize_message(stepper_to_msg(
+            StepperCommand(0.0, 0, 0.0, False, False), _ZERO)), wire.JOINT_STATE,
+            ('position', 'velocity'))
+
+    def write(self, command: StepperCommand, stamp_ns: int) -> bytes:
+        """The message for ``command`` stamped ``stamp_ns``."""
+        return self._template.fill(stamp_ns, float(command.total_microsteps),
+                                   command.step_rate_hz)
+
+
+class ClockOut:
+    """Serialised ``/clock`` messages."""
+
+    def __init__(self) -> None:
+        self._template = wire.StampTemplate(serialize_message(Clock()))
+
+    def write(self, stamp_ns: int) -> bytes:
+        """The clock at ``stamp_ns``."""
+        return self._template.fill(stamp_ns)
 
 
 def health_to_msg(reports: Sequence[HealthReport], stamp: Time) -> DiagnosticArray:

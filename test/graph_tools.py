@@ -22,12 +22,13 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from cip_ros.conversions import msg_to_accel, msg_to_health, msg_to_stepper
+from cip_ros.conversions import AccelIn, msg_to_health, ns_to_stamp, StateIn, StepperIn
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import HealthReport
 from cip_ros.nodes.qos import RECORDER_QOS
@@ -86,6 +87,22 @@ def _ns(msg: JointState | AccelStamped) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
 
+def joints_cdr(names: list[str], position: list[float], velocity: list[float] | None = None,
+               stamp_ns: int = 0) -> bytes:
+    """A serialised JointState, as a raw subscription hands it (or a publisher takes it)."""
+    msg = JointState(name=names, position=position, velocity=velocity or [])
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    return bytes(serialize_message(msg))
+
+
+def accel_cdr(value: float, stamp_ns: int) -> bytes:
+    """A serialised AccelStamped with ``accel.linear.x = value``."""
+    msg = AccelStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.accel.linear.x = value
+    return bytes(serialize_message(msg))
+
+
 class Probe(Node):
     """Records ground truth and commands by sample stamp.
 
@@ -100,19 +117,25 @@ class Probe(Node):
         self.commands: dict[int, float] = {}
         self.counts = 0
         self._on_command = on_command
-        self.create_subscription(JointState, 'ground_truth/state', self._truth, RECORDER_QOS)
-        self.create_subscription(AccelStamped, 'command', self._command, RECORDER_QOS)
-        self.create_subscription(JointState, 'encoder/counts', self._count, RECORDER_QOS)
+        # Raw, read as the nodes read them: this probe shares the graph's process.
+        self._truth_in, self._command_in = StateIn(), AccelIn()
+        self.create_subscription(JointState, 'ground_truth/state', self._truth, RECORDER_QOS,
+                                 raw=True)
+        self.create_subscription(AccelStamped, 'command', self._command, RECORDER_QOS, raw=True)
+        self.create_subscription(JointState, 'encoder/counts', self._count, RECORDER_QOS,
+                                 raw=True)
 
-    def _truth(self, m: JointState) -> None:
-        self.truth[_ns(m)] = (m.position[0], m.velocity[0], m.position[1], m.velocity[1])
+    def _truth(self, data: bytes) -> None:
+        stamp_ns, state = self._truth_in.read(data)
+        self.truth[stamp_ns] = (state[0], state[1], state[2], state[3])
 
-    def _command(self, m: AccelStamped) -> None:
-        self.commands[_ns(m)] = m.accel.linear.x
+    def _command(self, data: bytes) -> None:
+        stamp_ns, value = self._command_in.read(data)
+        self.commands[stamp_ns] = value
         if self._on_command is not None:
-            self._on_command(self, len(self.commands), m.accel.linear.x)
+            self._on_command(self, len(self.commands), value)
 
-    def _count(self, m: JointState) -> None:
+    def _count(self, data: bytes) -> None:
         self.counts += 1
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -229,7 +252,8 @@ class FaultProbe(Node):
         self._gate: Any = None
         self._outputs: list[Any] = []
         self.create_subscription(JointState, 'ground_truth/state', self._truth, RECORDER_QOS)
-        self.create_subscription(AccelStamped, 'command', self._command, RECORDER_QOS)
+        self._accel_in, self._applied_in, self._stepper_in = AccelIn(), AccelIn(), StepperIn()
+        self.create_subscription(AccelStamped, 'command', self._command, RECORDER_QOS, raw=True)
         self.create_subscription(DiagnosticArray, '/diagnostics', self._diagnostics, 100)
         self.arm_client = self.create_client(Trigger, 'controller/arm')
         self.disarm_client = self.create_client(Trigger, 'controller/disarm')
@@ -241,19 +265,18 @@ class FaultProbe(Node):
 
     # Only what a consumer would accept is recorded: a test's own malformed messages on
     # these topics are not outputs of the graph.
-    def _command(self, m: AccelStamped) -> None:
+    def _command(self, data: bytes) -> None:
         with contextlib.suppress(MessageError):
-            self.commands.append((_ns(m), time.time_ns(), msg_to_accel(m)))
+            stamp_ns, value = self._accel_in.read(data)
+            self.commands.append((stamp_ns, time.time_ns(), value))
 
-    def _pulses(self, m: JointState) -> None:
+    def _pulses(self, data: bytes) -> None:
         with contextlib.suppress(MessageError):
-            msg_to_stepper(m)
-            self.pulse_stamps.append(_ns(m))
+            self.pulse_stamps.append(self._stepper_in.read(data)[0])
 
-    def _applied(self, m: AccelStamped) -> None:
+    def _applied(self, data: bytes) -> None:
         with contextlib.suppress(MessageError):
-            msg_to_accel(m)
-            self.applied_stamps.append(_ns(m))
+            self.applied_stamps.append(self._applied_in.read(data)[0])
 
     def _diagnostics(self, m: DiagnosticArray) -> None:
         now = time.time_ns()
@@ -288,9 +311,9 @@ class FaultProbe(Node):
         if on and not self._outputs:
             self._outputs = [
                 self.create_subscription(JointState, 'stepper/command', self._pulses,
-                                         RECORDER_QOS),
+                                         RECORDER_QOS, raw=True),
                 self.create_subscription(AccelStamped, 'stepper/applied_acceleration',
-                                         self._applied, RECORDER_QOS)]
+                                         self._applied, RECORDER_QOS, raw=True)]
         elif not on:
             for sub in self._outputs:
                 self.destroy_subscription(sub)

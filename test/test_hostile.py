@@ -21,7 +21,9 @@ from typing import Any
 
 from geometry_msgs.msg import AccelStamped
 from graph_tools import (
+    accel_cdr,
     fresh_domain_id,
+    joints_cdr,
     private_domain_id,
     Probe,
     ros_context,
@@ -35,7 +37,6 @@ from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from cip_ros import conversions as conv
@@ -150,20 +151,6 @@ def test_extreme_values_on_a_running_graph_never_stop_the_loop(
     assert np.max(np.abs(truth[-500:, 2])) < 0.05
 
 
-def _joints(names: list[str], position: list[float], velocity: list[float] | None = None,
-            stamp_ns: int = 0) -> JointState:
-    msg = JointState(name=names, position=position, velocity=velocity or [])
-    msg.header.stamp = conv.ns_to_stamp(stamp_ns)
-    return msg
-
-
-def _accel(value: float, stamp_ns: int) -> AccelStamped:
-    msg = AccelStamped()
-    msg.header.stamp = conv.ns_to_stamp(stamp_ns)
-    msg.accel.linear.x = value
-    return msg
-
-
 def test_inputs_the_loop_trusts_are_bounded_and_future_stamps_rejected(
         monkeypatch: pytest.MonkeyPatch, stabilization: Scenario) -> None:
     """A huge push, a teleporting stepper total, future stamps: rejected, nothing stalls.
@@ -181,15 +168,16 @@ def test_inputs_the_loop_trusts_are_bounded_and_future_stamps_rejected(
         by_class = {type(x): x for x in nodes[:5]}
         plant = by_class[PlantSim]
         plant._on_push(serialize_message(Float64(data=1e308)))
-        plant._on_command(conv.stepper_to_msg(StepperCommand(0.0, 10**9, 0.0, False, False),
-                                              conv.ns_to_stamp(plant.session.stamp_ns)))
-        by_class[StateEstimator]._on_applied(_accel(5.0, future))
-        by_class[StateEstimator]._on_positions(_joints(['cart', 'pendulum'], [0.0, 0.0],
+        plant._on_command(serialize_message(conv.stepper_to_msg(
+            StepperCommand(0.0, 10**9, 0.0, False, False),
+            conv.ns_to_stamp(plant.session.stamp_ns))))
+        by_class[StateEstimator]._on_applied(accel_cdr(5.0, future))
+        by_class[StateEstimator]._on_positions(joints_cdr(['cart', 'pendulum'], [0.0, 0.0],
                                                        stamp_ns=future))
-        by_class[ControllerNode]._on_state(_joints(['cart', 'pendulum'], [0.0, 0.0],
+        by_class[ControllerNode]._on_state(joints_cdr(['cart', 'pendulum'], [0.0, 0.0],
                                                    [0.0, 0.0], stamp_ns=future))
-        by_class[StepperDriverNode]._on_command(_accel(15.0, future))
-        by_class[EncoderDriver].source._on_msg(_joints(['cart_encoder', 'pendulum_encoder'],
+        by_class[StepperDriverNode]._on_command(accel_cdr(15.0, future))
+        by_class[EncoderDriver].source._on_data(joints_cdr(['cart_encoder', 'pendulum_encoder'],
                                                        [0.0, 0.0], stamp_ns=future))
 
     code = spin_nodes(compose(GraphArguments(), [lambda: Probe(on_command=inject)], nodes),
@@ -213,7 +201,7 @@ class _Foreign(Node):
     def __init__(self, context: Any) -> None:
         super().__init__('foreign_commander', namespace='/cip', context=context)
         self.pub = self.create_publisher(AccelStamped, 'command', 10)
-        self.create_timer(0.001, lambda: self.pub.publish(_accel(15.0, time.time_ns())))
+        self.create_timer(0.001, lambda: self.pub.publish(accel_cdr(15.0, time.time_ns())))
 
 
 def _realtime_rig(context: Any) -> list[CipNode]:
@@ -302,19 +290,23 @@ def test_a_flood_of_pushes_takes_no_more_than_its_share() -> None:
         try:
             assert spin_until(executor, lambda: len(probe.truth) > 2000, 20.0), 'no start'
             quiet = _window(executor, plant, stepper, 3.0)
+            start = time.monotonic()
             proc = subprocess.Popen([sys.executable, '-c', FLOODER, '3.5'],
                                     env=ros_env(domain), stdout=subprocess.PIPE, text=True)
             spin_for(executor, 0.3)
             flooded = _window(executor, plant, stepper, 3.0)
             out, _ = proc.communicate(timeout=30)
-            read = plant.pushes.dropped
+            spin_for(executor, 0.2)  # the last pushes in flight
+            elapsed = time.monotonic() - start
         finally:
             for node in (*rig, probe):
                 node.destroy_node()
     truth = np.array([v for _, v in sorted(probe.truth.items())])
-    sent = int(out.split()[-1])
-    # Beyond 50 a second (plus a burst of 5) every push is dropped unread.
-    assert sent > 3000 and read > 0.8 * (sent - 50 * 4.0 - 5), (sent, read)
+    sent, taken, dropped = int(out.split()[-1]), plant.pushes.allowed, plant.pushes.dropped
+    # At most 50 a second (plus a burst of 5) are read; every other push that reached the
+    # plant (DDS may drop some from its queue first) is dropped unread.
+    assert sent > 3000 and dropped > 1000, (sent, dropped)
+    assert 0 < taken <= 50 * elapsed + 5 and taken + dropped <= sent, (taken, dropped, sent)
     assert all(n.fault is None for n in rig)
     assert flooded[0] <= quiet[0] + 1, (quiet, flooded)
     assert flooded[1] >= quiet[1] - 0.1, (quiet, flooded)

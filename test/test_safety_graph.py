@@ -37,10 +37,12 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from graph_tools import (
+    accel_cdr,
     call,
     fastdds_shm_clean,
     fastdds_transports,
     FaultProbe,
+    joints_cdr,
     LOCAL_DISCOVERY,
     note_retry,
     private_domain_id,
@@ -111,20 +113,6 @@ def _stamp(ns: int) -> Time:
     return conv.ns_to_stamp(ns)
 
 
-def _joints(names: list[str], position: list[float], velocity: list[float] | None = None,
-            stamp_ns: int = 0) -> JointState:
-    msg = JointState(name=names, position=position, velocity=velocity or [])
-    msg.header.stamp = _stamp(stamp_ns)
-    return msg
-
-
-def _accel(value: float, stamp_ns: int) -> AccelStamped:
-    msg = AccelStamped()
-    msg.header.stamp = _stamp(stamp_ns)
-    msg.accel.linear.x = value
-    return msg
-
-
 # Messages ------------------------------------------------------------------------------
 
 def test_health_reports_round_trip_through_a_diagnostic_array() -> None:
@@ -189,34 +177,34 @@ def test_malformed_messages_leave_the_lockstep_run_bit_identical(
         stamp = max(probe.commands) + 1  # not a sample stamp
         old = 1  # older than every sample since the first
         encoder = _node(nodes, EncoderDriver)
-        for m in (_joints(counts_names, [math.nan, 0.0], stamp_ns=stamp),
-                  _joints(['a', 'b'], [1.0, 2.0], stamp_ns=stamp),
-                  _joints(counts_names, [1.0], stamp_ns=stamp),
-                  _joints(counts_names, [1.5, 2.0], stamp_ns=stamp),
-                  _joints(counts_names, [1.0, 2.0], stamp_ns=old)):
-            encoder.source._on_msg(m)
+        for m in (joints_cdr(counts_names, [math.nan, 0.0], stamp_ns=stamp),
+                  joints_cdr(['a', 'b'], [1.0, 2.0], stamp_ns=stamp),
+                  joints_cdr(counts_names, [1.0], stamp_ns=stamp),
+                  joints_cdr(counts_names, [1.5, 2.0], stamp_ns=stamp),
+                  joints_cdr(counts_names, [1.0, 2.0], stamp_ns=old)):
+            encoder.source._on_data(m)
         estimator = _node(nodes, StateEstimator)
-        for m in (_joints(joint_names, [math.nan, 0.0], stamp_ns=stamp),
-                  _joints(joint_names[::-1], [0.0, 0.0], stamp_ns=stamp),
-                  _joints(joint_names, [0.0], stamp_ns=stamp),
-                  _joints(joint_names, [0.0, 0.0], stamp_ns=old)):
+        for m in (joints_cdr(joint_names, [math.nan, 0.0], stamp_ns=stamp),
+                  joints_cdr(joint_names[::-1], [0.0, 0.0], stamp_ns=stamp),
+                  joints_cdr(joint_names, [0.0], stamp_ns=stamp),
+                  joints_cdr(joint_names, [0.0, 0.0], stamp_ns=old)):
             estimator._on_positions(m)
-        for a in (_accel(math.nan, stamp), _accel(math.inf, stamp), _accel(0.0, old)):
+        for a in (accel_cdr(math.nan, stamp), accel_cdr(math.inf, stamp), accel_cdr(0.0, old)):
             estimator._on_applied(a)
         controller = _node(nodes, ControllerNode)
-        for m in (_joints(joint_names, [0.0, 0.0], [math.nan, 0.0], stamp_ns=stamp),
-                  _joints(joint_names, [math.inf, 0.0], [0.0, 0.0], stamp_ns=stamp),
-                  _joints(['x', 'y'], [0.0, 0.0], [0.0, 0.0], stamp_ns=stamp),
-                  _joints(joint_names, [0.0, 0.0], stamp_ns=stamp),
-                  _joints(joint_names, [0.0, 0.0], [0.0, 0.0], stamp_ns=old)):
+        for m in (joints_cdr(joint_names, [0.0, 0.0], [math.nan, 0.0], stamp_ns=stamp),
+                  joints_cdr(joint_names, [math.inf, 0.0], [0.0, 0.0], stamp_ns=stamp),
+                  joints_cdr(['x', 'y'], [0.0, 0.0], [0.0, 0.0], stamp_ns=stamp),
+                  joints_cdr(joint_names, [0.0, 0.0], stamp_ns=stamp),
+                  joints_cdr(joint_names, [0.0, 0.0], [0.0, 0.0], stamp_ns=old)):
             controller._on_state(m)
         stepper = _node(nodes, StepperDriverNode)
-        for a in (_accel(math.nan, stamp), _accel(-math.inf, stamp), _accel(1.0, old)):
+        for a in (accel_cdr(math.nan, stamp), accel_cdr(-math.inf, stamp), accel_cdr(1.0, old)):
             stepper._on_command(a)
         plant = _node(nodes, PlantSim)
-        for m in (_joints(['cart_stepper'], [0.0], [math.nan], stamp_ns=stamp),
-                  _joints(['cart_stepper'], [0.5], [0.0], stamp_ns=stamp),
-                  _joints(['wheel'], [0.0], [0.0], stamp_ns=stamp)):
+        for m in (joints_cdr(['cart_stepper'], [0.0], [math.nan], stamp_ns=stamp),
+                  joints_cdr(['cart_stepper'], [0.5], [0.0], stamp_ns=stamp),
+                  joints_cdr(['wheel'], [0.0], [0.0], stamp_ns=stamp)):
             plant._on_command(m)
         plant._on_push(serialize_message(Float64(data=math.nan)))
 
@@ -313,7 +301,7 @@ def test_the_plant_exits_nonzero_when_the_lockstep_loop_stalls(
         def _on_counts(self, msg: JointState) -> None:
             if len(answered) < 100:
                 answered.append(1)
-                self.pub.publish(_joints(['cart_stepper'], [0.0], [0.0],
+                self.pub.publish(joints_cdr(['cart_stepper'], [0.0], [0.0],
                                          conv.stamp_to_ns(msg.header.stamp)))
 
     code = spin_nodes([PlantSim, Echo], ['--ros-args', '-p', 'safety.stall_timeout_s:=0.2'],
@@ -355,7 +343,7 @@ class Commander(Node):
     def _on_sample(self, msg: JointState) -> None:
         if self.left != 0:
             self.last_stamp_ns = conv.stamp_to_ns(msg.header.stamp)
-            self.pub.publish(_accel(self.accel, self.last_stamp_ns))
+            self.pub.publish(accel_cdr(self.accel, self.last_stamp_ns))
             self.left -= 1 if self.left > 0 else 0
 
 
@@ -657,11 +645,11 @@ def _faults(tmp: Path) -> Session:
         for _ in range(10):
             s = time.time_ns() - 200_000  # fresh; no real sample carries it
             injected.append(s)
-            pubs['encoder/counts'].publish(_joints(enc, [math.nan, 1.0], stamp_ns=s))
-            pubs['joint_states'].publish(_joints(jn, [0.0], stamp_ns=s))
-            pubs['state_estimate'].publish(_joints(jn, [0.0, math.nan], [0.0, 0.0], s))
-            pubs['stepper/command'].publish(_joints(['wheel'], [0.0], [0.0], s))
-            accel_pubs['stepper/applied_acceleration'].publish(_accel(math.nan, s))
+            pubs['encoder/counts'].publish(joints_cdr(enc, [math.nan, 1.0], stamp_ns=s))
+            pubs['joint_states'].publish(joints_cdr(jn, [0.0], stamp_ns=s))
+            pubs['state_estimate'].publish(joints_cdr(jn, [0.0, math.nan], [0.0, 0.0], s))
+            pubs['stepper/command'].publish(joints_cdr(['wheel'], [0.0], [0.0], s))
+            accel_pubs['stepper/applied_acceleration'].publish(accel_cdr(math.nan, s))
             spin_for(executor, 0.03)
         spin_for(executor, 1.2)  # a diagnostics period: the counts after
         probe.watch_outputs(False)
@@ -818,7 +806,7 @@ def test_bag_recorded_through_the_faults_is_readable_and_complete(
     from mcap.reader import make_reader
     from rosbags.highlevel import AnyReader
 
-    from cip_ros.analysis.bagdata import load_run
+    from cip_ros.analysis import load_run
 
     s = faults_session
     assert s.codes['recorder'] == 0, s.logs['recorder']

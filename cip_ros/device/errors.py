@@ -63,6 +63,17 @@ class LinkError(CipError, OSError):
     """A serial port cannot be opened, written or configured."""
 
 
+class CalibrationError(CipError, RuntimeError):
+    """No encoder calibration now: no sample has come yet, or the joint is not still."""
+
+
+class DeviceError(CipError, RuntimeError):
+    """The device cannot be used: refused, faulted, lost or of another kind than configured.
+
+    The message says what happened and names the values and parameters involved.
+    """
+
+
 ERROR_CLASSES: dict[str, type[ProtocolError]] = {
     cls.__name__: cls
     for cls in (FramingError, CrcError, VersionError, UnknownTypeError, LengthError, FieldError)

@@ -20,6 +20,8 @@ refuses ``use_sim_time:=true``: on a rig nothing may switch them off.
 from __future__ import annotations
 
 from collections.abc import Callable
+import inspect
+import os
 import time
 import traceback
 from typing import Any, ClassVar, TypeVar
@@ -43,6 +45,40 @@ from cip_ros.nodes.logs import route_core_logging, ThrottledLog
 from cip_ros.nodes.parameters import NodeParameters
 
 Prepared = TypeVar('Prepared')
+PROFILE = os.environ.get('CIP_ROS_PROFILE', '') not in ('', '0')
+"""With CIP_ROS_PROFILE=1 every guarded callback's CPU time is counted (benchmarks/
+profile_loop.py prints the table); off, the guards cost nothing more."""
+NO_ARGUMENTS = inspect.Signature()
+CALLBACK_CPU: dict[tuple[str, str], list[int]] = {}
+"""(node, callback) -> [calls, thread CPU ns], filled when PROFILE is on."""
+
+
+def _profiled(node: str, name: str, callback: Callable[..., Any],
+              timer: bool = False) -> Callable[..., Any]:
+    """``callback`` with its calls and thread CPU time counted in CALLBACK_CPU.
+
+    A timer's wrapper takes no argument: the executor would pass a TimerInfo to one that
+    takes any.
+    """
+    entry = CALLBACK_CPU.setdefault((node, name), [0, 0])
+    clock = time.thread_time_ns
+
+    def timed(msg: Any) -> Any:
+        start = clock()
+        try:
+            return callback(msg)
+        finally:
+            entry[0] += 1
+            entry[1] += clock() - start
+
+    def timed_timer() -> Any:
+        start = clock()
+        try:
+            return callback()
+        finally:
+            entry[0] += 1
+            entry[1] += clock() - start
+    return timed_timer if timer else timed
 
 
 class CipNode(Node):
@@ -113,7 +149,8 @@ class CipNode(Node):
                 callback(msg)
             except Exception as err:  # the node's safe state instead of a dead process
                 self._callback_failed(f'{topic} callback', err)
-        return self.create_subscription(msg_type, topic, guarded, qos, raw=raw)
+        run = _profiled(self.NAME, topic, guarded) if PROFILE else guarded
+        return self.create_subscription(msg_type, topic, run, qos, raw=raw)
 
     def every(self, period_s: float, callback: Callable[[], None], *,
               resettable: bool = False) -> Timer:
@@ -121,13 +158,20 @@ class CipNode(Node):
 
         ``resettable``: the node resets this timer, so it gets a clock of its own.
         """
+        name = getattr(callback, '__name__', 'timer')
+
         def guarded() -> None:
             try:
                 callback()
             except Exception as err:  # the node's safe state instead of a dead process
-                self._callback_failed(f'{getattr(callback, "__name__", "timer")} timer', err)
+                self._callback_failed(f'{name} timer', err)
         clock = resettable_timer_clock() if resettable else self.timer_clock
-        return self.create_timer(period_s, guarded, clock=clock)
+        run: Any = _profiled(self.NAME, f'{name} timer', guarded, timer=True) if PROFILE \
+            else guarded
+        # The executor looks at a timer callback's signature on every call (for a
+        # TimerInfo argument); a ready-made one saves it building one each time.
+        run.__signature__ = NO_ARGUMENTS
+        return self.create_timer(period_s, run, clock=clock)
 
     def serve(self, srv_type: Any, name: str,
               callback: Callable[[Any, Any], Any]) -> Service[Any, Any]:

@@ -84,11 +84,14 @@ class ControllerNode(CipNode):
         self._state_watchdog = Watchdog(config.safety.state_timeout_s)
         self._last_state_stamp_ns = -1
         self._last_command_stamp_ns = -1
-        self._last_msg: AccelStamped | None = None
+        self._last_msg: bytes | None = None
+        self._state_in = conv.StateIn()
+        self._command_out = conv.AccelOut()
         self.set_input_limits(config)
         self.pub = self.create_publisher(AccelStamped, COMMAND.name, LOOP_PUBLISHER_QOS)
         self.armed_pub = self.create_publisher(Bool, ARMED.name, LATCHED_QOS)
-        self.subscribe(JointState, STATE_ESTIMATE.name, self._on_state, LOOP_SUBSCRIBER_QOS)
+        self.subscribe(JointState, STATE_ESTIMATE.name, self._on_state, LOOP_SUBSCRIBER_QOS,
+                       raw=True)
         self.serve(Trigger, '~/arm', self._on_arm)
         self.serve(Trigger, '~/disarm', self._on_disarm)
         if config.safety.stop_on_record_loss:
@@ -138,10 +141,9 @@ class ControllerNode(CipNode):
             f'{config.controller.alpha}')
 
     # Per sample ----------------------------------------------------------------------
-    def _on_state(self, msg: JointState) -> None:
-        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
+    def _on_state(self, data: bytes) -> None:
         try:
-            state = conv.msg_to_state(msg)
+            stamp_ns, state = self._state_in.read(data)
             check_stamp_order(stamp_ns, self._last_state_stamp_ns)
             self.check_input_time(stamp_ns)
         except MessageError as err:
@@ -173,7 +175,7 @@ class ControllerNode(CipNode):
             return
         self._last_command = u
         self._last_command_stamp_ns = stamp_ns
-        self._last_msg = conv.accel_to_msg(u, msg.header.stamp, self._last_msg)
+        self._last_msg = self._command_out.write(u, stamp_ns)
         self.pub.publish(self._last_msg)
         self.monitor.output(stamp_ns)
 

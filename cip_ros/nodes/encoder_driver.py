@@ -5,6 +5,13 @@ rig_bridge, or a plugin). The calibration of ``encoder.*`` (zero counts, signs; 
 cip_ros.core.sensors.Encoders) is applied here, the one place that turns counts into
 positions, so a pendulum encoder zeroed while hanging reads upright as 0.
 
+Two std_srvs/Trigger services calibrate it on a rig (docs/rig.md): ``~/zero_cart`` (the cart
+stands at home now: ``encoder.cart_zero_counts`` becomes the current count) and
+``~/zero_pendulum_hanging`` (the pendulum hangs at rest now: ``encoder.pendulum_upright_counts``
+becomes the current count plus half a revolution). Each sets the parameter, so ``ros2 param
+dump`` saves it, and says what it set; it refuses, with the reason, before the first sample
+or while the joint moves (cip_ros.device.calibration).
+
 Samples with non-finite or fractional counts, wrong names or lengths, stamps older than
 the last sample or ahead of the newest known time, or (real time) stamps older than
 ``safety.max_input_age_s`` are rejected and counted; nothing goes out for them. The
@@ -14,10 +21,12 @@ whole diagnostics period.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
-from builtin_interfaces.msg import Time
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
@@ -26,6 +35,8 @@ from cip_ros.core.health import Health
 from cip_ros.core.records import EncoderCounts
 from cip_ros.core.safety import check_stamp_order
 from cip_ros.core.sensors import Encoders
+from cip_ros.device.calibration import Calibrated, CountsWindow
+from cip_ros.device.errors import CalibrationError
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import input_health, NodeStatus
 from cip_ros.nodes.encoder_sources import open_source
@@ -44,9 +55,12 @@ class EncoderDriver(CipNode):
         super().__init__(**kwargs)
         self.params = self.declare_config(self._prepare, self._apply)
         self._last_stamp_ns = -1
-        self._msg: JointState | None = None
+        self._positions_out = conv.PositionsOut()
+        self.window = CountsWindow()
         self._apply(self.params.config, self.params.prepared)
         self.pub = self.create_publisher(JointState, JOINT_POSITIONS.name, LOOP_PUBLISHER_QOS)
+        self.serve(Trigger, '~/zero_cart', self._zero_cart)
+        self.serve(Trigger, '~/zero_pendulum_hanging', self._zero_pendulum_hanging)
         self.start_diagnostics(self.params.config.diagnostics_period_s)
         self.source = open_source(self.params.config.encoder.source, self, self._on_counts,
                                   self._on_reject)
@@ -59,10 +73,9 @@ class EncoderDriver(CipNode):
         self.encoders = encoders
         self.set_input_limits(config)
 
-    def _on_counts(self, stamp: Time, counts: EncoderCounts) -> None:
+    def _on_counts(self, stamp_ns: int, counts: EncoderCounts) -> None:
         if self.fault is not None:
             return
-        stamp_ns = conv.stamp_to_ns(stamp)
         try:
             check_stamp_order(stamp_ns, self._last_stamp_ns)
             self.check_input_time(stamp_ns)
@@ -71,12 +84,37 @@ class EncoderDriver(CipNode):
             self._on_reject(err)
             return
         self._last_stamp_ns = stamp_ns
-        self._msg = conv.positions_to_msg(positions, stamp, self._msg)
-        self.pub.publish(self._msg)
+        self.window.add(stamp_ns, counts)
+        self.pub.publish(self._positions_out.write(positions, stamp_ns))
         self.monitor.output(stamp_ns)
 
     def _on_reject(self, err: MessageError) -> None:
         self.log.reject('encoder sample', err)
+
+    # Calibration ---------------------------------------------------------------------
+    def _zero_cart(self, request: Trigger.Request, response: Trigger.Response
+                   ) -> Trigger.Response:
+        encoder = self.params.config.encoder
+        return self._calibrate(response, lambda: self.window.zero_cart(encoder.cart_zero_counts))
+
+    def _zero_pendulum_hanging(self, request: Trigger.Request, response: Trigger.Response
+                               ) -> Trigger.Response:
+        encoder = self.params.config.encoder
+        return self._calibrate(response, lambda: self.window.zero_pendulum_hanging(
+            encoder.pendulum_counts_per_rev, encoder.pendulum_upright_counts))
+
+    def _calibrate(self, response: Trigger.Response,
+                   calibrate: Callable[[], Calibrated]) -> Trigger.Response:
+        try:
+            result = calibrate()
+        except CalibrationError as err:
+            return conv.fill_trigger(response, False, f'not calibrated: {err}')
+        outcome = self.set_parameters([Parameter(result.parameter, value=result.value)])[0]
+        if not outcome.successful:
+            return conv.fill_trigger(response, False, f'{result.parameter} = {result.value:g} '
+                                                      f'was refused: {outcome.reason}')
+        self.get_logger().info(f'calibrated: {result.message}')
+        return conv.fill_trigger(response, True, result.message)
 
     def health(self) -> NodeStatus:
         """OK while converting; WARN or STALE when the counts stop."""

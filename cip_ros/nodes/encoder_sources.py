@@ -1,6 +1,7 @@
 """Where the encoder driver's raw counts come from: the seam to the hardware.
 
-A source delivers ``(stamp, EncoderCounts)`` pairs to a callback. ``topic`` (the
+A source delivers ``(stamp_ns, EncoderCounts)`` pairs (the sample time in integer
+nanoseconds) to a callback. ``topic`` (the
 default) subscribes to raw counts on ``encoder/counts`` as the plant simulation,
 or a micro-controller bridge, publishes them. A hardware source (a counter card,
 a serial link) is a class with the same two methods, made available under a name
@@ -14,7 +15,6 @@ from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Protocol
 
-from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
@@ -24,7 +24,7 @@ from cip_ros.core.records import EncoderCounts
 from cip_ros.nodes.qos import LOOP_SUBSCRIBER_QOS
 from cip_ros.topics import ENCODER_COUNTS
 
-CountsCallback = Callable[[Time, EncoderCounts], None]
+CountsCallback = Callable[[int, EncoderCounts], None]
 RejectCallback = Callable[[MessageError], None]
 
 
@@ -47,21 +47,22 @@ class TopicEncoderSource:
         self._node = node
         self._on_counts = on_counts
         self._on_reject = on_reject
+        self._counts_in = conv.CountsIn()
         subscribe = getattr(node, 'subscribe', None)  # a CipNode guards the callback
         if subscribe is not None:
-            self._sub = subscribe(JointState, ENCODER_COUNTS.name, self._on_msg,
-                                  LOOP_SUBSCRIBER_QOS)
+            self._sub = subscribe(JointState, ENCODER_COUNTS.name, self._on_data,
+                                  LOOP_SUBSCRIBER_QOS, raw=True)
         else:
-            self._sub = node.create_subscription(JointState, ENCODER_COUNTS.name, self._on_msg,
-                                                 LOOP_SUBSCRIBER_QOS)
+            self._sub = node.create_subscription(JointState, ENCODER_COUNTS.name, self._on_data,
+                                                 LOOP_SUBSCRIBER_QOS, raw=True)
 
-    def _on_msg(self, msg: JointState) -> None:
+    def _on_data(self, data: bytes) -> None:
         try:
-            counts = conv.msg_to_counts(msg)
+            stamp_ns, counts = self._counts_in.read(data)
         except MessageError as err:
             self._on_reject(err)
             return
-        self._on_counts(msg.header.stamp, counts)
+        self._on_counts(stamp_ns, counts)
 
     def close(self) -> None:
         """Stop the subscription."""

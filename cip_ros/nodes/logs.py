@@ -108,15 +108,17 @@ class RateLimit:
         self._burst = float(burst)
         self._tokens = float(burst)
         self._last_ns = time.monotonic_ns()
+        self.allowed = 0
         self.dropped = 0
 
     def allow(self) -> bool:
-        """Whether one more event fits now (a dropped one is counted)."""
+        """Whether one more event fits now (both outcomes are counted)."""
         now = time.monotonic_ns()
         self._tokens = min(self._burst, self._tokens + (now - self._last_ns) * self._per_ns)
         self._last_ns = now
         if self._tokens >= 1.0:
             self._tokens -= 1.0
+            self.allowed += 1
             return True
         self.dropped += 1
         return False

@@ -67,13 +67,16 @@ class PlantSim(CipNode):
         self.lockstep = self.session.lockstep
         self.pushes = RateLimit(PUSH_RATE_HZ, burst=5)
         self.finished: Future[bool] = Future()
-        self._truth_msg: JointState | None = None
-        self._counts_msg: JointState | None = None
+        self._counts_out = conv.CountsOut()
+        self._truth_out = conv.StateOut()
+        self._clock_out = conv.ClockOut()
+        self._command_in = conv.StepperIn()
         self.counts_pub = self.create_publisher(JointState, ENCODER_COUNTS.name,
                                                 LOOP_PUBLISHER_QOS)
         self.truth_pub = self.create_publisher(JointState, TRUE_STATE.name, LOOP_PUBLISHER_QOS)
         self.clock_pub = self.create_publisher(Clock, '/clock', 10)
-        self.subscribe(JointState, STEPPER_COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS)
+        self.subscribe(JointState, STEPPER_COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS,
+                       raw=True)
         self.subscribe(Float64, PUSH.name, self._on_push, INPUT_QOS, raw=True)
         self.start_diagnostics(config.diagnostics_period_s)
         if self.lockstep:
@@ -102,21 +105,19 @@ class PlantSim(CipNode):
             self.resolve_topic_name(STEPPER_COMMAND.name)) >= 1
 
     def _publish_sample(self, resend: bool = False) -> None:
-        stamp = conv.ns_to_stamp(self.session.stamp_ns)
+        stamp_ns = self.session.stamp_ns
         if self.lockstep:
-            self.clock_pub.publish(Clock(clock=stamp))
+            self.clock_pub.publish(self._clock_out.write(stamp_ns))
             self.session.pacer.sent(time.monotonic_ns(), resend)
-        self._publish_counts(stamp)  # the loop's input first, then the analysis topic
-        self._truth_msg = conv.state_to_msg(self.rig.state, stamp, self._truth_msg)
-        self.truth_pub.publish(self._truth_msg)
+        self._publish_counts(stamp_ns)  # the loop's input first, then the analysis topic
+        self.truth_pub.publish(self._truth_out.write(self.rig.state, stamp_ns))
         if self.rig.at_end_stop:
             self.log.error('end stop', lambda: (
                 f'cart at the end stop: x = {self.rig.state[0]:.4f} m, |x| >= '
                 f'safety.end_stop_m = {self.params.config.safety.end_stop_m:g} m'))
 
-    def _publish_counts(self, stamp: Any) -> None:
-        self._counts_msg = conv.counts_to_msg(self.rig.counts(), stamp, self._counts_msg)
-        self.counts_pub.publish(self._counts_msg)
+    def _publish_counts(self, stamp_ns: int) -> None:
+        self.counts_pub.publish(self._counts_out.write(self.rig.counts(), stamp_ns))
 
     def _finish(self, ok: bool, message: str) -> None:
         self._timer.cancel()
@@ -151,13 +152,12 @@ class PlantSim(CipNode):
             return
         self.log.info('push', f'pendulum pushed: theta_dot += {change:g} rad/s')
 
-    def _on_command(self, msg: JointState) -> None:
+    def _on_command(self, data: bytes) -> None:
         try:
-            rate, total = conv.msg_to_stepper(msg)
+            stamp, rate, total = self._command_in.read(data)
         except MessageError as err:
             self.log.reject('stepper command', err)
             return
-        stamp = conv.stamp_to_ns(msg.header.stamp)
         if not self.lockstep:
             if self.session.realtime_command(stamp, rate, total, time.time_ns()):
                 self.monitor.output(stamp)
@@ -201,7 +201,7 @@ class PlantSim(CipNode):
             return
         tick = self.session.realtime_tick(self.get_clock().now().nanoseconds)
         if tick.kind == 'held':
-            self._publish_counts(conv.ns_to_stamp(tick.stamp_ns))
+            self._publish_counts(tick.stamp_ns)
         elif tick.kind == 'done':
             self._end_if_done()
         elif tick.kind == 'sample':

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from builtin_interfaces.msg import Time
 from geometry_msgs.msg import AccelStamped
 from sensor_msgs.msg import JointState
 
@@ -58,15 +57,18 @@ class StateEstimator(CipNode):
         self.params = self.declare_config(self._prepare, self._apply)
         self.dropped_samples = 0
         self._last_stamp_ns = -1
-        self._last_msg: JointState | None = None
+        self._last_msg: bytes | None = None
+        self._positions_in = conv.PositionsIn()
+        self._applied_in = conv.AccelIn('applied acceleration')
+        self._state_out = conv.StateOut()
         self._applied = (-1, 0.0)  # stamp of the sample it was applied at, value
-        self._pending: tuple[Time, JointPositions] | None = None
+        self._pending: tuple[int, JointPositions] | None = None
         self._apply(self.params.config, self.params.prepared)
         self.pub = self.create_publisher(JointState, STATE_ESTIMATE.name, LOOP_PUBLISHER_QOS)
         self.subscribe(JointState, JOINT_POSITIONS.name, self._on_positions,
-                       LOOP_SUBSCRIBER_QOS)
+                       LOOP_SUBSCRIBER_QOS, raw=True)
         self.subscribe(AccelStamped, APPLIED_ACCELERATION.name, self._on_applied,
-                       LOOP_SUBSCRIBER_QOS)
+                       LOOP_SUBSCRIBER_QOS, raw=True)
         self.start_diagnostics(self.params.config.diagnostics_period_s)
 
     # Parameters ----------------------------------------------------------------------
@@ -94,10 +96,9 @@ class StateEstimator(CipNode):
         self.set_input_limits(config)
 
     # Per sample ----------------------------------------------------------------------
-    def _on_applied(self, msg: AccelStamped) -> None:
-        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
+    def _on_applied(self, data: bytes) -> None:
         try:
-            value = conv.msg_to_accel(msg)
+            stamp_ns, value = self._applied_in.read(data)
             check_stamp_order(stamp_ns, self._applied[0])
             # The applied acceleration answers a position sample this node has seen.
             check_not_future(stamp_ns, self._last_stamp_ns, self._max_future_ns)
@@ -110,12 +111,11 @@ class StateEstimator(CipNode):
             self._pending = None
             self._estimate(*pending)
 
-    def _on_positions(self, msg: JointState) -> None:
+    def _on_positions(self, data: bytes) -> None:
         if self.fault is not None:
             return
-        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         try:
-            positions = conv.msg_to_positions(msg)
+            stamp_ns, positions = self._positions_in.read(data)
             check_stamp_order(stamp_ns, self._last_stamp_ns)
             self.check_input_time(stamp_ns)
         except MessageError as err:
@@ -128,17 +128,16 @@ class StateEstimator(CipNode):
         if not first and self.waits_for_input and self._applied[0] != self._last_stamp_ns:
             if self._pending is not None:
                 self.dropped_samples += 1  # superseded before its input came
-            self._pending = (msg.header.stamp, positions)
+            self._pending = (stamp_ns, positions)
             return
-        self._estimate(msg.header.stamp, positions)
+        self._estimate(stamp_ns, positions)
 
-    def _estimate(self, stamp: Time, positions: JointPositions) -> None:
+    def _estimate(self, stamp_ns: int, positions: JointPositions) -> None:
         first = self._last_stamp_ns < 0
         assert self.estimator is not None
         state = self.estimator.update(positions, 0.0 if first else self._applied[1])
-        stamp_ns = conv.stamp_to_ns(stamp)
         self._last_stamp_ns = stamp_ns
-        self._last_msg = conv.state_to_msg(state, stamp, self._last_msg)
+        self._last_msg = self._state_out.write(state, stamp_ns)
         self.pub.publish(self._last_msg)
         self.monitor.output(stamp_ns)
 

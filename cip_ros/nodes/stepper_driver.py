@@ -16,7 +16,6 @@ from __future__ import annotations
 import time
 from typing import Any, NamedTuple
 
-from builtin_interfaces.msg import Time
 from geometry_msgs.msg import AccelStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
@@ -26,6 +25,7 @@ from cip_ros.core.config import Config
 from cip_ros.core.disturbance import DisturbanceProfile
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health
+from cip_ros.core.records import StepperCommand
 from cip_ros.core.safety import (
     check_sample_age,
     check_stamp_order,
@@ -49,7 +49,8 @@ from cip_ros.topics import (
     STEPPER_COMMAND,
 )
 
-Messages = tuple[AccelStamped, AccelStamped, JointState]
+Messages = tuple[bytes, bytes, bytes]
+"""Serialised applied acceleration, disturbance and pulses of one sample."""
 WATCH_PERIOD_S = 0.005
 """How often the watchdog looks for missing commands (s); the ramp runs at the sample rate."""
 COMMANDER_CHECK_PERIOD_S = 0.1
@@ -86,6 +87,10 @@ class StepperDriverNode(CipNode):
         self._first_stamp_ns: int | None = None
         self._last_stamp_ns = -1
         self._last_msgs: Messages | None = None
+        self._command_in = conv.AccelIn('command')
+        self._positions_in = conv.PositionsIn()
+        self._accel_out = conv.AccelOut()
+        self._pulses_out = conv.StepperOut()
         self._apply(config, setup)
         self.applied_pub = self.create_publisher(AccelStamped, APPLIED_ACCELERATION.name,
                                                  LOOP_PUBLISHER_QOS)
@@ -93,7 +98,8 @@ class StepperDriverNode(CipNode):
                                                      LOOP_PUBLISHER_QOS)
         self.pulses_pub = self.create_publisher(JointState, STEPPER_COMMAND.name,
                                                 LOOP_PUBLISHER_QOS)
-        self.subscribe(AccelStamped, COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS)
+        self.subscribe(AccelStamped, COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS,
+                       raw=True)
         # Raw: only the stamp of each sample is read (the first one is decoded once for
         # the position reference), so remembering the samples costs no deserialisation.
         self.subscribe(JointState, JOINT_POSITIONS.name, self._on_sample, LOOP_SUBSCRIBER_QOS,
@@ -125,25 +131,26 @@ class StepperDriverNode(CipNode):
 
     # Inputs --------------------------------------------------------------------------
     def _on_sample(self, data: bytes) -> None:
-        self.gate.sample(conv.stamp_of_cdr(data))
-        if not self.drive.referenced:
-            try:
-                positions = conv.msg_to_positions(conv.joint_state_from_cdr(data))
-            except MessageError as err:
-                self.log.reject('joint positions', err)
+        try:
+            if self.drive.referenced:
+                self.gate.sample(conv.stamp_of_cdr(data))
                 return
-            self.drive.reference(positions.cart_position_m)
-            self.get_logger().info(f'cart position referenced to the encoder: x = '
-                                   f'{positions.cart_position_m:.4f} m')
+            stamp_ns, positions = self._positions_in.read(data)
+        except MessageError as err:
+            self.log.reject('joint positions', err)
+            return
+        self.gate.sample(stamp_ns)
+        self.drive.reference(positions.cart_position_m)
+        self.get_logger().info(f'cart position referenced to the encoder: x = '
+                               f'{positions.cart_position_m:.4f} m')
 
     def _on_armed(self, msg: Bool) -> None:
         if self.gate.armed(conv.msg_to_armed(msg)) and self.fault is None:
             self.get_logger().info('one commander and an armed controller: following again')
 
-    def _on_command(self, msg: AccelStamped) -> None:
-        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
+    def _on_command(self, data: bytes) -> None:
         try:
-            accel = conv.msg_to_accel(msg)
+            stamp_ns, accel = self._command_in.read(data)
             check_stamp_order(stamp_ns, self._last_stamp_ns)
             if self.realtime:
                 check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
@@ -158,9 +165,9 @@ class StepperDriverNode(CipNode):
             self._ramp_timer.cancel()
             self.get_logger().info('commands resumed')
             self.publish_status()
-        self._follow(accel, stamp_ns, msg.header.stamp)
+        self._follow(accel, stamp_ns)
 
-    def _follow(self, accel: float, stamp_ns: int, stamp: Time) -> None:
+    def _follow(self, accel: float, stamp_ns: int) -> None:
         if self._first_stamp_ns is None:
             self._first_stamp_ns = stamp_ns
         # Time from the sample index, as the plant counts it.
@@ -177,9 +184,15 @@ class StepperDriverNode(CipNode):
                 f'{out.applied_acceleration_m_s2:.3f} m/s^2, speed '
                 f'{self.driver.velocity_m_s:.3f} m/s'))
         self._last_stamp_ns = stamp_ns
-        self._last_msgs = conv.stepper_outputs(out, d, stamp, self._last_msgs)
+        self._last_msgs = self._outputs(out, d, stamp_ns)
         self._publish(self._last_msgs)
         self.monitor.output(stamp_ns)
+
+    def _outputs(self, out: StepperCommand, disturbance_m_s2: float, stamp_ns: int
+                 ) -> Messages:
+        return (self._accel_out.write(out.applied_acceleration_m_s2, stamp_ns),
+                self._accel_out.write(disturbance_m_s2, stamp_ns),
+                self._pulses_out.write(out, stamp_ns))
 
     def _publish(self, msgs: Messages) -> None:
         # The applied acceleration goes first: the estimator needs it before the plant's
@@ -231,7 +244,7 @@ class StepperDriverNode(CipNode):
         driver = self.driver
         for _ in range(due):
             out = driver.stop()
-        self._publish(conv.stepper_outputs(out, 0.0, self.get_clock().now().to_msg()))
+        self._publish(self._outputs(out, 0.0, self.get_clock().now().nanoseconds))
         # Done once a standing sample (applied 0) is out: the estimator keeps using the
         # newest applied acceleration, which must not stay that of the ramp.
         if driver.velocity_m_s == 0.0 and out.applied_acceleration_m_s2 == 0.0:

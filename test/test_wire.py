@@ -1,0 +1,183 @@
+"""The loop's wire codec against rclpy's own serialiser, and against hostile bytes.
+
+Every reader result is compared with what ``rclpy.serialization.deserialize_message``
+makes of the same bytes; every writer's bytes must deserialise to the message the
+``*_to_msg`` builder makes. Malformed input must raise MessageError and nothing else.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import AccelStamped
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from cip_ros import conversions as conv
+from cip_ros import wire
+from cip_ros.core.errors import MessageError
+from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
+
+RNG = random.Random(20261215)
+
+
+def _stamp(ns: int) -> Time:
+    return conv.ns_to_stamp(ns)
+
+
+def _joint_state(names: list[str], position: list[float],
+                 velocity: tuple[float, ...] | list[float] = (),
+                 stamp_ns: int = 0, frame_id: str = '') -> bytes:
+    msg = JointState(name=names, position=position, velocity=list(velocity))
+    msg.header.stamp = conv.ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    return bytes(serialize_message(msg))
+
+
+def _accel(x: float, stamp_ns: int = 0, frame_id: str = 'rail') -> bytes:
+    msg = AccelStamped()
+    msg.header.stamp = conv.ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.accel.linear.x = x
+    msg.accel.angular.z = 7.0
+    return bytes(serialize_message(msg))
+
+
+def _values() -> list[float]:
+    return [RNG.uniform(-1e3, 1e3) for _ in range(4)]
+
+
+def test_writers_make_what_rclpy_makes() -> None:
+    for _ in range(50):
+        stamp = RNG.randrange(0, 2**31 * 10**9)
+        x, v, theta, omega = _values()
+        cases = [
+            (conv.StateOut().write(PlantState(x, v, theta, omega), stamp),
+             conv.state_to_msg(PlantState(x, v, theta, omega), _stamp(stamp)), JointState),
+            (conv.PositionsOut().write(JointPositions(x, theta), stamp),
+             conv.positions_to_msg(JointPositions(x, theta), _stamp(stamp)), JointState),
+            (conv.CountsOut().write(EncoderCounts(int(x), int(v)), stamp),
+             conv.counts_to_msg(EncoderCounts(int(x), int(v)), _stamp(stamp)), JointState),
+            (conv.AccelOut().write(x, stamp), conv.accel_to_msg(x, _stamp(stamp)), AccelStamped),
+            (conv.StepperOut().write(StepperCommand(v, int(x), 0.0, False, False), stamp),
+             conv.stepper_to_msg(StepperCommand(v, int(x), 0.0, False, False), _stamp(stamp)),
+             JointState),
+        ]
+        for data, msg, msgtype in cases:
+            assert deserialize_message(data, msgtype) == msg
+            assert len(data) == len(serialize_message(msg))
+    clock = conv.ClockOut().write(1_234_567_890_123)
+    assert deserialize_message(clock, Clock).clock == conv.ns_to_stamp(1_234_567_890_123)
+
+
+def test_a_writer_reused_leaves_no_trace_of_the_last_sample() -> None:
+    out = conv.StateOut()
+    first = out.write(PlantState(1.0, 2.0, 3.0, 4.0), 5)
+    out.write(PlantState(9.0, 9.0, 9.0, 9.0), 99)
+    assert out.write(PlantState(1.0, 2.0, 3.0, 4.0), 5) == first
+
+
+def test_readers_read_what_rclpy_reads() -> None:
+    state_in, positions_in, counts_in = conv.StateIn(), conv.PositionsIn(), conv.CountsIn()
+    accel_in, stepper_in = conv.AccelIn(), conv.StepperIn()
+    for _ in range(50):
+        stamp = RNG.randrange(0, 2**31 * 10**9)
+        x, v, theta, omega = _values()
+        data = _joint_state(['cart', 'pendulum'], [x, theta], [v, omega], stamp)
+        msg = deserialize_message(data, JointState)
+        assert state_in.read(data) == (stamp, PlantState(msg.position[0], msg.velocity[0],
+                                                         msg.position[1], msg.velocity[1]))
+        data = _joint_state(['cart', 'pendulum'], [x, theta], stamp_ns=stamp)
+        assert positions_in.read(data) == (stamp, JointPositions(x, theta))
+        data = _joint_state(['cart_encoder', 'pendulum_encoder'], [round(x), round(v)],
+                            stamp_ns=stamp)
+        assert counts_in.read(data) == (stamp, EncoderCounts(round(x), round(v)))
+        assert accel_in.read(_accel(x, stamp)) == (stamp, x)
+        data = _joint_state(['cart_stepper'], [float(round(x))], [v], stamp)
+        assert stepper_in.read(data) == (stamp, v, round(x))
+    # One layout per topic: parsed in full once, then read at the remembered offsets.
+    assert state_in._wire.layouts_learned == 1 and accel_in._wire.layouts_learned == 1
+
+
+def test_a_changed_layout_is_parsed_again_and_read_right() -> None:
+    reader = conv.AccelIn()
+    assert reader.read(_accel(1.5, 10)) == (10, 1.5)
+    assert reader.read(_accel(-2.5, 11, frame_id='a_much_longer_frame_name')) == (11, -2.5)
+    assert reader.read(_accel(3.5, 12, frame_id='rail')) == (12, 3.5)
+    assert reader._wire.layouts_learned == 3
+    # Same length, other names: the structural bytes differ, so the names are checked.
+    positions = conv.PositionsIn()
+    positions.read(_joint_state(['cart', 'pendulum'], [0.1, 0.2]))
+    with pytest.raises(MessageError, match=r"joint names \['cart', 'pendulux'\]"):
+        positions.read(_joint_state(['cart', 'pendulux'], [0.1, 0.2]))
+    assert positions.read(_joint_state(['cart', 'pendulum'], [0.3, 0.4], stamp_ns=3)) == \
+        (3, JointPositions(0.3, 0.4))
+
+
+def test_garbage_in_padding_keeps_the_fast_path() -> None:
+    data = bytearray(_joint_state(['cart', 'pendulum'], [0.1, 0.2], [0.3, 0.4], 77))
+    reader = conv.StateIn()
+    reader.read(bytes(data))
+    data[17:20] = b'\xaa\xbb\xcc'  # after frame_id '' (1 byte at 16): alignment padding
+    assert reader.read(bytes(data)) == (77, PlantState(0.1, 0.3, 0.2, 0.4))
+    assert reader._wire.layouts_learned == 1
+
+
+def test_big_endian_messages_are_read() -> None:
+    stamp_ns = 3 * 10**9 + 5
+    body = struct.pack('>iI', 3, 5) + struct.pack('>I', 5) + b'rail\x00' + b'\x00' * 7
+    body += struct.pack('>6d', 2.25, 0, 0, 0, 0, 0)
+    assert conv.AccelIn().read(b'\x00\x00\x00\x00' + body) == (stamp_ns, 2.25)
+
+
+@pytest.mark.parametrize('reader, data, reason', [
+    (conv.StateIn(), _joint_state(['cart', 'pendulum'], [0.1, 0.2]), 'velocity has 0 entries'),
+    (conv.StateIn(), _joint_state(['cart', 'pendulum'], [0.1, math.nan], [0.0, 0.0]),
+     'not finite'),
+    (conv.PositionsIn(), _joint_state(['cart'], [0.1]), 'joint names'),
+    (conv.CountsIn(), _joint_state(['cart_encoder', 'pendulum_encoder'], [1.5, 2.0]),
+     'not whole numbers'),
+    (conv.StepperIn(), _joint_state(['cart_stepper'], [1.5], [0.0]), 'not a whole number'),
+    (conv.AccelIn(), _accel(math.inf), 'not finite'),
+    (conv.AccelIn(), _joint_state(['cart', 'pendulum'], [0.0, 0.0]), 'bytes after the content'),
+    (conv.AccelIn(), b'\x07\x07\x00\x00' + bytes(60), 'not a CDR message'),
+    (conv.StateIn(), _joint_state(['cart', 'pendulum'], [0.1, 0.2], [0.0, 0.0])[:-20],
+     'ends inside a field'),
+])
+def test_malformed_inputs_are_message_errors(reader: object, data: bytes, reason: str) -> None:
+    with pytest.raises(MessageError, match=reason):
+        reader.read(data)  # type: ignore[attr-defined]
+
+
+def test_random_bytes_and_truncations_raise_only_message_errors() -> None:
+    good = _joint_state(['cart', 'pendulum'], [0.1, 0.2], [0.3, 0.4], 5)
+    readers = [conv.StateIn(), conv.PositionsIn(), conv.AccelIn(), conv.StepperIn(),
+               conv.CountsIn()]
+    samples = [good[:n] for n in range(len(good))]
+    samples += [bytes(RNG.getrandbits(8) for _ in range(RNG.randrange(0, 200)))
+                for _ in range(300)]
+    for _ in range(300):  # a good message with one byte changed
+        changed = bytearray(good)
+        changed[RNG.randrange(len(good))] = RNG.getrandbits(8)
+        samples.append(bytes(changed))
+    remembering = conv.StateIn()  # holds the good layout: the bad bytes meet the fast path
+    for data in samples:
+        remembering.read(good)
+        for reader in (remembering, *readers):
+            try:
+                reader.read(data)
+            except MessageError:
+                pass
+
+
+def test_stamps_of_raw_messages() -> None:
+    assert conv.stamp_of_cdr(_accel(0.0, 12_345_678_901)) == 12_345_678_901
+    with pytest.raises(MessageError, match='not a stamped CDR message'):
+        conv.stamp_of_cdr(b'\x00\x01\x00\x00\x01')
+    with pytest.raises(ValueError, match='no reader'):
+        wire.LayoutReader('std_msgs/msg/Float64', ('data',), 'x')

@@ -10,17 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cip_ros.analysis.bagdata import load_run, RunData
-from cip_ros.analysis.cdr import decode_rows, parse_message, stack_messages
-from cip_ros.analysis.report import (
+from cip_ros.analysis import (
     analyze_run,
     disturbance_windows,
+    load_run,
     markdown_table,
     paper_row,
     plot_runs,
+    RunData,
     to_csv,
     to_json,
 )
+from cip_ros.analysis.cdr import decode_rows, stack_messages
 from cip_ros.analysis.synthetic import (
     accel_stamped_cdr,
     joint_state_cdr,
@@ -34,6 +35,7 @@ from cip_ros.bags.writer import BagWriter, ros_typestore
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.paper import TABLE_II, TABLE_III
 from cip_ros.tools import analyze
+from cip_ros.wire import parse_message
 
 JS = 'sensor_msgs/msg/JointState'
 AS = 'geometry_msgs/msg/AccelStamped'

@@ -20,7 +20,7 @@ from rosbags.interfaces import QosDurability, QosReliability
 from rosbags.rosbag2 import Reader
 import yaml
 
-from cip_ros.analysis.bagdata import load_run
+from cip_ros.analysis import load_run
 from cip_ros.analysis.synthetic import accel_stamped_cdr, joint_state_cdr
 from cip_ros.bags import repair
 from cip_ros.bags.errors import BagError
@@ -74,8 +74,9 @@ def test_every_message_reads_back_with_rosbags(tmp_path: Path, storage: str) -> 
     assert counts == {'/cip/joint_states': 700, '/cip/state_estimate': 700, '/cip/command': 700}
     assert msg.accel.linear.x == 0.0  # type: ignore[attr-defined]
     suffix = '.mcap' if storage == 'mcap' else '.db3'
-    assert [p.suffix for p in (tmp_path / 'bag').iterdir() if p.suffix in ('.mcap', '.db3')] \
-        == [suffix]
+    # rosbag2's SequentialWriter names the first file <folder name>_0.<extension>.
+    assert [p.name for p in (tmp_path / 'bag').iterdir() if p.suffix in ('.mcap', '.db3')] \
+        == [f'bag_0{suffix}']
 
 
 def test_mcap_reads_back_with_the_independent_mcap_reader(tmp_path: Path) -> None:
@@ -84,7 +85,7 @@ def test_mcap_reads_back_with_the_independent_mcap_reader(tmp_path: Path) -> Non
     store = ros_typestore()
     expected = {(m[0], m[2]): store.deserialize_cdr(m[3], m[1]) for m in messages}
     seen = 0
-    with (tmp_path / 'bag' / 'bag.mcap').open('rb') as stream:
+    with (tmp_path / 'bag' / 'bag_0.mcap').open('rb') as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
@@ -173,7 +174,7 @@ def test_chunks_reach_the_disk_every_flush_period(tmp_path: Path) -> None:
     data = accel_stamped_cdr(0)
     for k in range(1000):  # 1 s of log time at 1 kHz
         bag.write('/cip/command', 1_000_000 * k, data)
-    assert bag.flush_count >= 4
+    assert bag.flush_count == 3  # at 0.25, 0.5 and 0.75 s of log time
     shutil.copytree(tmp_path / 'bag', tmp_path / 'copy')  # what a SIGKILL would leave
     report = repair_bag(tmp_path / 'copy', tmp_path / 'fixed')
     bag.close()
@@ -197,7 +198,7 @@ def test_repair_of_an_intact_bag_copies_everything(tmp_path: Path) -> None:
 def test_repair_tolerates_a_torn_mcap_tail_anywhere(tmp_path: Path) -> None:
     messages = _messages(1500)
     _write(tmp_path / 'bag', messages, flush_period_s=0.1)
-    whole = (tmp_path / 'bag' / 'bag.mcap').read_bytes()
+    whole = (tmp_path / 'bag' / 'bag_0.mcap').read_bytes()
     previous = -1
     for i, fraction in enumerate((0.2, 0.5, 0.77, 0.999)):
         torn = tmp_path / f'torn{i}'
@@ -321,41 +322,66 @@ def test_sigkill_loses_at_most_half_a_second_and_sigterm_loses_nothing(tmp_path:
             assert np.array_equal(index, np.arange(index.size)), name
 
 
-@pytest.mark.parametrize('fail_after', [0, 1])
-def test_an_interrupted_write_leaves_a_bag_every_reader_reads(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fail_after: int) -> None:
-    # A SIGINT raises KeyboardInterrupt in whatever runs, here inside rosbags' MCAP
-    # writer after it indexed the message (fail_after 0: before the record is written;
-    # 1: after its first part is written).
-    from rosbags.rosbag2 import storage_mcap
+class _Interrupting(bytearray):
+    """A pending chunk whose next append takes ``part`` bytes, then raises KeyboardInterrupt."""
 
+    armed = False
+    part = 0
+
+    def __iadd__(self, other: Any) -> _Interrupting:
+        if type(self).armed:
+            type(self).armed = False
+            super().__iadd__(bytes(other)[:type(self).part])
+            raise KeyboardInterrupt
+        super().__iadd__(other)
+        return self
+
+
+class _InterruptingIndex(list):  # type: ignore[type-arg]
+    """Message index entries whose next extend raises after the record went in."""
+
+    armed = False
+
+    def extend(self, values: Any) -> None:
+        if type(self).armed:
+            type(self).armed = False
+            raise KeyboardInterrupt
+        super().extend(values)
+
+
+@pytest.mark.parametrize('where', ['before_record', 'inside_record', 'before_index'])
+def test_an_interrupted_write_leaves_a_bag_every_reader_reads(tmp_path: Path,
+                                                              where: str) -> None:
+    # A SIGINT raises KeyboardInterrupt in whatever bytecode runs, here in the middle of
+    # adding a message to the pending chunk: before its record, halfway through it, or
+    # between the record and its index entry.
     messages = _messages(300)
     path = tmp_path / 'bag'
-    real = storage_mcap.write_record
-    calls = {'armed': False}
-
-    def interrupted(bio: Any, op: int, record: Any) -> None:
-        if calls['armed'] and op == 0x05:
-            calls['armed'] = False
-            if fail_after:
-                bio.write(bytes([op]))
-            raise KeyboardInterrupt
-        real(bio, op, record)
-
-    monkeypatch.setattr(storage_mcap, 'write_record', interrupted)
     bag = BagWriter(path, storage='mcap', flush_period_s=10.0)
+    lost = None
     with bag:
         for topic, msgtype, _, _ in messages[:3]:
             bag.add_topic(topic, msgtype, 'reliable')
+        storage = bag._mcap
+        assert storage is not None
+        storage._pending = _Interrupting()
+        storage._pending_index = {cid: _InterruptingIndex() for cid in (1, 2, 3)}
+        _Interrupting.part = 20 if where == 'inside_record' else 0
         for i, (topic, _, t, data) in enumerate(messages):
-            calls['armed'] = i == 400
+            if i == 400:
+                if where == 'before_index':
+                    _InterruptingIndex.armed = True
+                else:
+                    _Interrupting.armed = True
             try:
                 bag.write(topic, t, data)
             except KeyboardInterrupt:
                 lost = (topic, t, data)
+    assert lost is not None
     kept = [(m[0], m[2], m[3]) for m in messages if (m[0], m[2], m[3]) != lost]
     assert sorted(_read_rosbags(path)) == sorted(kept)
     run = load_run(path)  # the fast path, which trusts the chunk index
-    assert sum(series.count for series in run.topics.values()) == len(kept) == 899
-    with (path / 'bag.mcap').open('rb') as f:
+    assert sum(info.count for info in run.catalogue.values()) == len(kept) == 899
+    assert sum(series.count for series in run.topics.values()) == 899
+    with (path / 'bag_0.mcap').open('rb') as f:
         assert sum(1 for _ in make_reader(f).iter_messages()) == 899

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cip_ros.analysis.cdr import ACCEL_STAMPED, JOINT_STATE, parse_message
 from cip_ros.bags.writer import BagWriter, MetadataValue, ros_typestore
 from cip_ros.topics import (
     APPLIED_ACCELERATION,
@@ -35,6 +34,7 @@ from cip_ros.topics import (
     STEPPER_JOINT,
     TRUE_STATE,
 )
+from cip_ros.wire import ACCEL_STAMPED, JOINT_STATE, parse_message
 
 WALL_START_NS = 1_700_000_000_000_000_000
 """Default wall-clock start of a synthetic recording (ns since the epoch)."""
@@ -205,6 +205,48 @@ def default_latency_ms() -> dict[str, float]:
     return {topic.name: 0.1 * (i + 1) for i, topic in enumerate(LOOP_TOPICS)}
 
 
+@dataclass(frozen=True)
+class _Recording:
+    """Stamps, log times and kept samples of every recorded topic (absolute names)."""
+
+    stamps_ns: NDArray[np.int64]
+    log_ns: dict[str, NDArray[np.int64]]
+    keep: dict[str, NDArray[np.bool_]]
+    values: dict[str, TopicValues]
+
+
+def _recording(signals: LoopSignals, names: Sequence[str], prefix: str, *, wall_clock: bool,
+               start_ns: int, latency_ms: Mapping[str, float] | None, latency_ramp_ms: float,
+               sim_speedup: float, drop_samples: Sequence[int],
+               drop_messages: Mapping[str, Sequence[int]] | None) -> _Recording:
+    values = loop_topic_values(signals)
+    n = signals.time_s.size
+    rel_ns = np.rint(signals.time_s * 1e9).astype(np.int64)
+    stamps = rel_ns + (start_ns if wall_clock else 0)
+    log_base = stamps if wall_clock else start_ns + np.rint(rel_ns / sim_speedup).astype(
+        np.int64)
+    latency = {**default_latency_ms(), **(latency_ms or {})}
+    ramp = latency_ramp_ms * (np.arange(n) % 100) / 100.0
+    keep = np.ones(n, dtype=bool)
+    keep[list(drop_samples)] = False
+    log_ns: dict[str, NDArray[np.int64]] = {}
+    kept: dict[str, NDArray[np.bool_]] = {}
+    for name in names:
+        topic_keep = keep.copy()
+        topic_keep[list((drop_messages or {}).get(name, ()))] = False
+        topic = f'{prefix}/{name}'
+        log_ns[topic] = log_base + np.rint((latency.get(name, 0.0) + ramp) * 1e6).astype(
+            np.int64)
+        kept[topic] = topic_keep
+    return _Recording(stamps, log_ns, kept,
+                      {f'{prefix}/{name}': values[name] for name in names})
+
+
+def _window(values: TopicValues, lo: int, hi: int) -> TopicValues:
+    return TopicValues(values.msgtype, values.names,
+                       {k: v[lo:hi] for k, v in values.fields.items()})
+
+
 def write_loop_bag(path: str | Path, signals: LoopSignals, *, storage: str = 'mcap',
                    metadata: Mapping[str, MetadataValue] | None = None,
                    wall_clock: bool = True, start_ns: int = WALL_START_NS,
@@ -213,8 +255,12 @@ def write_loop_bag(path: str | Path, signals: LoopSignals, *, storage: str = 'mc
                    drop_samples: Sequence[int] = (),
                    drop_messages: Mapping[str, Sequence[int]] | None = None,
                    topics: Sequence[str] | None = None, namespace: str = NAMESPACE,
-                   fast: bool = False, **writer_options: Any) -> dict[str, int]:
+                   fast: bool = False, window_samples: int = 20_000,
+                   **writer_options: Any) -> dict[str, int]:
     """Record ``signals`` as the graph would, into a new bag at ``path``.
+
+    Messages are serialised ``window_samples`` samples at a time, so hours of samples
+    need no more memory than their signals.
 
     Parameters
     ----------
@@ -231,40 +277,40 @@ def write_loop_bag(path: str | Path, signals: LoopSignals, *, storage: str = 'mc
         Per topic (relative name), samples whose message is missing there only.
     topics : sequence of str, optional
         Relative names of the topics to record (default: all loop topics).
+    writer_options
+        Passed to :class:`~cip_ros.bags.writer.BagWriter` (``compression``...).
 
     Returns
     -------
     dict of str to int
         Messages written per absolute topic name.
     """
-    values = loop_topic_values(signals)
     names = list(topics) if topics is not None else [t.name for t in LOOP_TOPICS]
-    n = signals.time_s.size
-    rel_ns = np.rint(signals.time_s * 1e9).astype(np.int64)
-    stamps = rel_ns + (start_ns if wall_clock else 0)
-    log_base = stamps if wall_clock else start_ns + np.rint(rel_ns / sim_speedup).astype(
-        np.int64)
-    latency = {**default_latency_ms(), **(latency_ms or {})}
-    ramp = latency_ramp_ms * (np.arange(n) % 100) / 100.0
-    keep = np.ones(n, dtype=bool)
-    keep[list(drop_samples)] = False
-    prefix = namespace.rstrip('/')
-    data: dict[str, tuple[list[bytes], NDArray[np.int64], NDArray[np.bool_]]] = {}
-    for name in names:
-        topic_keep = keep.copy()
-        topic_keep[list((drop_messages or {}).get(name, ()))] = False
-        log_ns = log_base + np.rint((latency.get(name, 0.0) + ramp) * 1e6).astype(np.int64)
-        data[name] = (serialize_topic(values[name], stamps, fast=fast), log_ns, topic_keep)
-    counts = {f'{prefix}/{name}': 0 for name in names}
+    rec = _recording(signals, names, namespace.rstrip('/'), wall_clock=wall_clock,
+                     start_ns=start_ns, latency_ms=latency_ms, latency_ramp_ms=latency_ramp_ms,
+                     sim_speedup=sim_speedup, drop_samples=drop_samples,
+                     drop_messages=drop_messages)
     with BagWriter(path, storage=storage, **writer_options) as bag:
         if metadata:
             bag.set_metadata(metadata)
-        for name in names:
-            bag.add_topic(f'{prefix}/{name}', values[name].msgtype, 'reliable')
-        order = [(f'{prefix}/{name}', *data[name]) for name in names]
-        for k in range(n):
-            for topic, messages, log_ns, topic_keep in order:
-                if topic_keep[k]:
-                    bag.write(topic, int(log_ns[k]), messages[k])
+        for topic, values in rec.values.items():
+            bag.add_topic(topic, values.msgtype, 'reliable')
+        return _write_samples(bag, rec, window_samples, fast)
+
+
+def _write_samples(bag: BagWriter, rec: _Recording, window_samples: int,
+                   fast: bool) -> dict[str, int]:
+    """Every kept sample, sample by sample, topic by topic; messages per topic."""
+    counts = dict.fromkeys(rec.values, 0)
+    n = rec.stamps_ns.size
+    for lo in range(0, n, window_samples):
+        hi = min(n, lo + window_samples)
+        order = [(topic, serialize_topic(_window(values, lo, hi), rec.stamps_ns[lo:hi],
+                                         fast=fast), rec.log_ns[topic], rec.keep[topic])
+                 for topic, values in rec.values.items()]
+        for k in range(lo, hi):
+            for topic, messages, log_ns, keep in order:
+                if keep[k]:
+                    bag.write(topic, int(log_ns[k]), messages[k - lo])
                     counts[topic] += 1
     return counts

@@ -1,14 +1,17 @@
-"""Rebuild a complete, readable rosbag2 bag from what a killed recorder left.
+"""Rebuild a complete, readable rosbag2 bag from what a killed or failed recorder left.
 
-A SIGKILL leaves no metadata.yaml, a torn MCAP tail or an open sqlite3 transaction.
+A SIGKILL leaves no metadata.yaml, a torn MCAP tail or an open sqlite3 transaction; a
+full disk may leave an MCAP file without summary (its footer names none) or without
+footer, and no metadata.yaml.
 
 MCAP is read with ``mcap``'s non-seeking ``StreamReader`` (it never looks for the
-footer or the summary, which a killed writer never wrote) and stops at the first record
-that is cut short; every message of the complete chunks before it is kept. An sqlite3
-file is copied with its hot journal, so SQLite rolls the unfinished transaction back and
-every committed message stays. Either way the messages are written into a new bag
-``DST`` with :class:`~cip_ros.bags.writer.BagWriter`, with the topics' definitions and
-QoS profiles and the run metadata of the sidecar ``run.yaml``.
+footer or the summary) and stops at the first record that is cut short; every message of
+the complete chunks before it is kept. An sqlite3 file is copied with its hot journal, so
+SQLite rolls the unfinished transaction back and every committed message stays. Either
+way the messages are written into a new bag ``DST`` with
+:class:`~cip_ros.bags.writer.BagWriter`, with the topics' definitions and QoS profiles
+and the run metadata of the sidecar ``run.yaml``. The report lists what the source
+lacked (:attr:`RepairReport.source_problems`).
 
 Command line::
 
@@ -35,13 +38,13 @@ from mcap.stream_reader import breakup_chunk, StreamReader
 import yaml
 
 from cip_ros.bags.errors import BagError
-from cip_ros.bags.writer import (
-    BagWriter,
+from cip_ros.bags.metadata import (
     decode_metadata_value,
+    METADATA_FILE,
     METADATA_SIDECAR,
     MetadataValue,
-    type_hash_of,
 )
+from cip_ros.bags.writer import BagWriter, type_hash_of
 
 _LOG = logging.getLogger(__name__)
 
@@ -61,13 +64,15 @@ class RepairReport:
     message_counts : dict of str to int
         Messages recovered per topic (topics without messages included).
     source_was_complete : bool
-        The source had a metadata.yaml and an intact file (nothing was torn).
+        The source had a metadata.yaml matching an intact, indexed storage file.
     discarded_bytes : int
         Bytes at the end of the MCAP file that held no complete chunk (0 for sqlite3).
     first_log_time_ns, last_log_time_ns : int or None
         Range of the recovered messages' log times.
     metadata : dict
         Run metadata carried over (from run.yaml or metadata.yaml ``custom_data``).
+    source_problems : tuple of str
+        What the source lacked, one phrase each (empty for a complete source).
     """
 
     source: Path
@@ -79,6 +84,7 @@ class RepairReport:
     first_log_time_ns: int | None
     last_log_time_ns: int | None
     metadata: dict[str, MetadataValue] = field(default_factory=dict)
+    source_problems: tuple[str, ...] = ()
 
     @property
     def total_messages(self) -> int:
@@ -95,8 +101,10 @@ class RepairReport:
         if self.first_log_time_ns is not None and self.last_log_time_ns is not None:
             span = (self.last_log_time_ns - self.first_log_time_ns) * 1e-9
             lines.append(f'  log time span {span:.3f} s')
-        if self.discarded_bytes:
-            lines.append(f'  discarded a torn tail of {self.discarded_bytes} bytes')
+        if self.source_was_complete:
+            lines.append('  the source was complete; copied as it is')
+        for problem in self.source_problems:
+            lines.append(f'  completed: {problem}')
         return '\n'.join(lines)
 
 
@@ -200,75 +208,102 @@ def _mcap_records(path: Path) -> Iterator[tuple[Any, int]]:
             yield record, stream.tell()
 
 
-def _repair_mcap(storage_file: Path, writer: BagWriter, qos: dict[str, str],
-                 stats: _Stats) -> tuple[bool, int]:
-    """Copy every message of the complete chunks; return (file was complete, bytes lost)."""
-    schemas: dict[int, Schema] = {}
-    topics: dict[int, str] = {}
-    good_end = 0
-    complete = False
+class _McapCopy:
+    """Copies the schemas, channels and messages of MCAP records into a new bag."""
 
-    def add_channel(channel: Channel) -> None:
-        if channel.id in topics:
+    def __init__(self, storage_file: Path, writer: BagWriter, qos: dict[str, str],
+                 stats: _Stats) -> None:
+        self.storage_file = storage_file
+        self.writer = writer
+        self.qos = qos
+        self.stats = stats
+        self.schemas: dict[int, Schema] = {}
+        self.topics: dict[int, str] = {}
+
+    def take(self, record: Any) -> None:
+        """One record outside a chunk or out of one."""
+        if isinstance(record, Schema):
+            self.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            self.channel(record)
+        elif isinstance(record, Message):
+            topic = self.topics.get(record.channel_id)
+            if topic is None:
+                msg = f'{self.storage_file}: message of unknown channel {record.channel_id}'
+                raise BagError(msg)
+            self.writer.write(topic, record.log_time, record.data)
+            self.stats.seen(topic, record.log_time)
+
+    def chunk(self, record: Chunk) -> bool:
+        """Copy a chunk's records; False when it is damaged (the stream ends there)."""
+        if record.compression == '' and len(record.data) != record.uncompressed_size:
+            return False  # cut short
+        try:
+            inner = breakup_chunk(record, validate_crc=True)
+        except UnsupportedCompressionError as err:
+            msg = f'{self.storage_file}: chunk compression {record.compression!r}: {err}'
+            raise BagError(msg) from err
+        except (McapError, struct.error, EOFError, ValueError) as err:
+            _LOG.info('%s: dropping a damaged chunk: %r', self.storage_file, err)
+            return False
+        for item in inner:
+            self.take(item)
+        return True
+
+    def channel(self, channel: Channel) -> None:
+        """Add a channel's topic with its schema's definition and its QoS."""
+        if channel.id in self.topics:
             return
-        schema = schemas.get(channel.schema_id)
+        schema = self.schemas.get(channel.schema_id)
         if schema is None:
-            msg = f'{storage_file}: channel {channel.topic} refers to unknown schema'
+            msg = f'{self.storage_file}: channel {channel.topic} refers to unknown schema'
             raise BagError(msg)
         msgdef = schema.data.decode('utf-8')
-        offered = qos.get(channel.topic)
+        offered = self.qos.get(channel.topic)
         if offered is None:
             offered = channel.metadata.get('offered_qos_profiles') or None
-        try:
-            type_hash = type_hash_of(schema.name, msgdef) if schema.encoding == 'ros2msg' \
-                else None
-        except BagError:
-            type_hash = None
+        type_hash = channel.metadata.get('topic_type_hash') or None
+        if type_hash is None and schema.encoding == 'ros2msg':
+            try:
+                type_hash = type_hash_of(schema.name, msgdef)
+            except BagError:
+                type_hash = None
         if type_hash is None:
-            writer.add_topic(channel.topic, schema.name, offered)
+            self.writer.add_topic(channel.topic, schema.name, offered)
         else:
-            writer.add_topic(channel.topic, schema.name, offered, msgdef=msgdef,
-                             type_hash=type_hash)
-        topics[channel.id] = channel.topic
-        stats.counts[channel.topic] = 0
+            self.writer.add_topic(channel.topic, schema.name, offered, msgdef=msgdef,
+                                  type_hash=type_hash)
+        self.topics[channel.id] = channel.topic
+        self.stats.counts[channel.topic] = 0
 
-    def take(record: Any) -> None:
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            add_channel(record)
-        elif isinstance(record, Message):
-            topic = topics.get(record.channel_id)
-            if topic is None:
-                msg = f'{storage_file}: message of unknown channel {record.channel_id}'
-                raise BagError(msg)
-            writer.write(topic, record.log_time, record.data)
-            stats.seen(topic, record.log_time)
 
+def _repair_mcap(storage_file: Path, writer: BagWriter, qos: dict[str, str],
+                 stats: _Stats) -> tuple[list[str], int]:
+    """Copy every message of the complete chunks; return what the file lacked, bytes lost."""
+    copy = _McapCopy(storage_file, writer, qos, stats)
+    good_end = 0
+    footer: Footer | None = None
     for record, end in _mcap_records(storage_file):
         if isinstance(record, Chunk):
-            if record.compression == '' and len(record.data) != record.uncompressed_size:
-                break  # cut short by the kill
-            try:
-                inner = breakup_chunk(record, validate_crc=True)
-            except UnsupportedCompressionError as err:
-                msg = f'{storage_file}: chunk compression {record.compression!r}: {err}'
-                raise BagError(msg) from err
-            except (McapError, struct.error, EOFError, ValueError) as err:
-                _LOG.info('%s: dropping a damaged chunk: %r', storage_file, err)
+            if not copy.chunk(record):
                 break
-            for item in inner:
-                take(item)
-        elif isinstance(record, (DataEnd, Footer)):
-            complete = complete or isinstance(record, Footer)
-        else:
-            take(record)
+        elif isinstance(record, Footer):
+            footer = record
+        elif not isinstance(record, DataEnd):
+            copy.take(record)
         good_end = end
-    size = storage_file.stat().st_size
-    return complete, 0 if complete else max(0, size - good_end)
+    if footer is None:
+        lost = max(0, storage_file.stat().st_size - good_end)
+        return [f'{storage_file.name} had no footer (a torn tail of {lost} bytes '
+                f'discarded)'], lost
+    if not footer.summary_start:
+        return [f'{storage_file.name} had no summary (no index)'], 0
+    return [], 0
 
 
-def _repair_sqlite(storage_file: Path, writer: BagWriter, stats: _Stats) -> None:
+def _repair_sqlite(storage_file: Path, writer: BagWriter, stats: _Stats) -> list[str]:
+    """Copy every committed message; return what the file lacked."""
+    problems = []
     with tempfile.TemporaryDirectory(prefix='cip_repair_') as tmp:
         copy = Path(tmp) / storage_file.name
         shutil.copy2(storage_file, copy)
@@ -276,36 +311,61 @@ def _repair_sqlite(storage_file: Path, writer: BagWriter, stats: _Stats) -> None
             companion = storage_file.with_name(storage_file.name + suffix)
             if companion.exists():
                 shutil.copy2(companion, copy.with_name(copy.name + suffix))
+                if suffix == '-journal':
+                    problems.append(f'{storage_file.name} had an unfinished transaction '
+                                    f'(rolled back)')
         try:
             conn = sqlite3.connect(str(copy))  # opening rolls a hot journal back
             try:
-                definitions = {str(t): (str(e), str(d), str(h)) for t, e, d, h in conn.execute(
-                    'SELECT topic_type, encoding, encoded_message_definition, '
-                    'type_description_hash FROM message_definitions')}
-                topic_rows = list(conn.execute(
-                    'SELECT id, name, type, offered_qos_profiles FROM topics ORDER BY id'))
-                names: dict[int, str] = {}
-                for topic_id, name, msgtype, qos in topic_rows:
-                    encoding, msgdef, type_hash = definitions.get(msgtype, ('', '', ''))
-                    if encoding == 'ros2msg' and msgdef and type_hash:
-                        writer.add_topic(name, msgtype, qos or None, msgdef=msgdef,
-                                         type_hash=type_hash)
-                    else:
-                        writer.add_topic(name, msgtype, qos or None)
-                    names[int(topic_id)] = str(name)
-                    stats.counts[str(name)] = 0
+                names = _copy_sqlite_topics(conn, writer, stats)
                 for topic_id, log_ns, data in conn.execute(
                         'SELECT topic_id, timestamp, data FROM messages ORDER BY id'):
                     topic = names.get(int(topic_id))
-                    if topic is None:
-                        continue
-                    writer.write(topic, int(log_ns), bytes(data))
-                    stats.seen(topic, int(log_ns))
+                    if topic is not None:
+                        writer.write(topic, int(log_ns), bytes(data))
+                        stats.seen(topic, int(log_ns))
             finally:
                 conn.close()
         except sqlite3.Error as err:
             msg = f'cannot read sqlite3 bag file {storage_file}: {err}'
             raise BagError(msg) from err
+    return problems
+
+
+def _copy_sqlite_topics(conn: sqlite3.Connection, writer: BagWriter,
+                        stats: _Stats) -> dict[int, str]:
+    """Add the database's topics to ``writer``; returns topic id -> name."""
+    definitions = {str(t): (str(e), str(d), str(h)) for t, e, d, h in conn.execute(
+        'SELECT topic_type, encoding, encoded_message_definition, '
+        'type_description_hash FROM message_definitions')}
+    names: dict[int, str] = {}
+    for topic_id, name, msgtype, qos in conn.execute(
+            'SELECT id, name, type, offered_qos_profiles FROM topics ORDER BY id'):
+        encoding, msgdef, type_hash = definitions.get(msgtype, ('', '', ''))
+        if encoding == 'ros2msg' and msgdef and type_hash:
+            writer.add_topic(name, msgtype, qos or None, msgdef=msgdef, type_hash=type_hash)
+        else:
+            writer.add_topic(name, msgtype, qos or None)
+        names[int(topic_id)] = str(name)
+        stats.counts[str(name)] = 0
+    return names
+
+
+def _metadata_problems(folder: Path, counts: dict[str, int]) -> list[str]:
+    """How a source's metadata.yaml disagrees with the messages recovered."""
+    path = folder / METADATA_FILE
+    if not path.is_file():
+        return ['no metadata.yaml']
+    try:
+        info = (yaml.safe_load(path.read_text(encoding='utf-8')) or {}).get(
+            'rosbag2_bagfile_information') or {}
+        claimed = {str(item['topic_metadata']['name']): int(item['message_count'])
+                   for item in info.get('topics_with_message_count') or []}
+    except (OSError, yaml.YAMLError, AttributeError, KeyError, TypeError, ValueError) as err:
+        return [f'an unreadable metadata.yaml ({err})']
+    return [f'metadata.yaml claimed {claimed.get(topic, 0)} messages of {topic}, the file '
+            f'holds {count}' for topic, count in counts.items()
+            if claimed.get(topic, 0) != count]
 
 
 def default_destination(src: Path) -> Path:
@@ -348,31 +408,31 @@ def repair_bag(src: str | Path, dst: str | Path | None = None) -> RepairReport:
             if metadata:
                 writer.set_metadata(metadata)
             if storage == 'mcap':
-                complete, discarded = _repair_mcap(storage_file, writer, _source_qos(folder),
+                problems, discarded = _repair_mcap(storage_file, writer, _source_qos(folder),
                                                    stats)
             else:
-                _repair_sqlite(storage_file, writer, stats)
-                complete, discarded = True, 0
+                problems, discarded = _repair_sqlite(storage_file, writer, stats), 0
     except BagError:
         shutil.rmtree(destination, ignore_errors=True)
         raise
-    if storage == 'mcap' and not stats.counts and not complete:
+    if storage == 'mcap' and not stats.counts and discarded:
         shutil.rmtree(destination, ignore_errors=True)
         msg = (f'{storage_file} holds no complete MCAP chunk: the recorder was killed before '
                f'its first flush, nothing to recover')
         raise BagError(msg)
+    problems = _metadata_problems(folder, stats.counts) + problems
     return RepairReport(
         source=source, destination=destination, storage=storage,
-        message_counts=dict(stats.counts),
-        source_was_complete=complete and (folder / 'metadata.yaml').is_file(),
+        message_counts=dict(stats.counts), source_was_complete=not problems,
         discarded_bytes=discarded, first_log_time_ns=stats.first_ns,
-        last_log_time_ns=stats.last_ns, metadata=metadata)
+        last_log_time_ns=stats.last_ns, metadata=metadata, source_problems=tuple(problems))
 
 
 def main(argv: list[str] | None = None) -> int:
     """``repair SRC [DST]``: print the messages recovered per topic; exit 2 on an error."""
     parser = argparse.ArgumentParser(
-        prog='repair', description='Rebuild a complete rosbag2 bag from a killed recording.')
+        prog='repair',
+        description='Rebuild a complete rosbag2 bag from a killed or failed recording.')
     parser.add_argument('src', help='bag folder (or .mcap/.db3 file) left by the recorder')
     parser.add_argument('dst', nargs='?', help='new bag folder (default: SRC_repaired)')
     args = parser.parse_args(argv)

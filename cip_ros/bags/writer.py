@@ -1,73 +1,94 @@
-"""A ROS-free rosbag2 writer for raw CDR messages that bounds the loss after a SIGKILL.
+"""A ROS-free rosbag2 writer for raw CDR messages: bounded loss on a kill, safe on a full disk.
 
-rosbags' MCAP storage keeps a chunk in memory until it reaches 1 MiB (a fixed size, no
-option) and its sqlite3 storage keeps one transaction open until ``close()``, so a killed
-recorder loses seconds of data (MCAP) or everything (sqlite3). ``BagWriter`` closes the
-pending chunk (or commits) whenever ``flush_period_s`` of log time or of wall-clock time
-has passed since the last flush, and hands the bytes to the OS. A kill then loses at most
-about one flush period; :func:`cip_ros.bags.repair.repair_bag` turns what is left into a
-complete bag.
+``BagWriter`` writes a rosbag2 folder as rosbag2 itself lays it out: ``<name>_0.mcap``
+(or ``<name>_0.db3``) and ``metadata.yaml`` of schema version 9 with ``ros_distro:
+kilted`` (see :mod:`cip_ros.bags.metadata`). Message definitions and their RIHS01 hashes
+come from rosbags' typestore.
 
-Run metadata (controller, alpha, scenario, mode...) goes into ``custom_data`` of
-rosbag2's ``metadata.yaml`` (string values, as rosbag2 stores them) and, typed and
-written at once, into the sidecar ``run.yaml`` that survives a kill.
+Durability: the pending MCAP chunk is written (the sqlite3 transaction committed) whenever
+``flush_period_s`` of log time or of wall-clock time has passed since the last flush, so a
+SIGKILL loses at most about one flush period; :func:`cip_ros.bags.repair.repair_bag`
+turns what is left into a complete bag.
+
+Failure: an ``OSError`` (ENOSPC, EFBIG, EIO...) or an sqlite3 error while writing puts the
+writer in the *failed* state instead of raising: the messages of the flush that failed
+are dropped, the file is cut back to its last complete chunk or transaction, later
+``write`` calls only count what they drop, and :attr:`BagWriter.failure` says why.
+``close()`` then leaves a metadata.yaml whose counts are what the storage file holds, or,
+when even that cannot be written, no metadata.yaml and a file ``repair`` completes
+(:attr:`BagWriter.needs_repair`). Errors of the caller (an unknown topic, bytes that are
+not bytes) raise :class:`~cip_ros.bags.errors.BagError` as before.
+
+Run metadata (controller, alpha, scenario, mode, time_base...) goes into ``custom_data``
+of metadata.yaml and, typed and at once, into the sidecar ``run.yaml``.
 
 Example
 -------
     with BagWriter('/tmp/run1') as bag:
-        bag.set_metadata({'controller': 'smc', 'alpha': 0.7, 'scenario': 'stabilization'})
+        bag.set_metadata({'controller': 'smc', 'alpha': 0.7, 'time_base': 'wall'})
         bag.add_topic('/cip/command', 'geometry_msgs/msg/AccelStamped', qos='reliable')
         bag.write('/cip/command', log_time_ns, cdr_bytes)
+        if bag.failed:
+            report(bag.failure)
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from functools import lru_cache
-import json
 import logging
 import math
-import os
 from pathlib import Path
 import sqlite3
 import threading
 import time
 from types import TracebackType
-from typing import Literal
+from typing import Any, Literal
 
-from rosbags.interfaces import Connection, Qos
-from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.rosbag2.metadata import parse_qos
-from rosbags.rosbag2.storage_mcap import McapWriter
-from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from rosbags.typesys.store import Typestore
-import yaml
 
 from cip_ros.bags.errors import BagError
+from cip_ros.bags.mcap_storage import (
+    COMPRESSIONS,
+    FINISHED_TORN,
+    FINISHED_UNINDEXED,
+    McapStorage,
+)
+from cip_ros.bags.metadata import (
+    bagfile_information,
+    decode_metadata_value,
+    encode_metadata_value,
+    information_text,
+    METADATA_SIDECAR,
+    MetadataValue,
+    parse_qos_profiles,
+    qos_profile_yaml,
+    qos_profiles_text,
+    storage_file_name,
+    TopicEntry,
+    write_metadata_file,
+    write_sidecar,
+)
+from cip_ros.bags.sqlite_storage import Sqlite3Storage
+
+__all__ = ['BagFailure', 'BagWriter', 'COMPRESSIONS', 'decode_metadata_value',
+           'DEFAULT_FLUSH_PERIOD_S', 'encode_metadata_value', 'METADATA_SIDECAR',
+           'MetadataValue', 'qos_profile_yaml', 'ros_typestore', 'STORAGES', 'type_hash_of',
+           'TYPESTORE_DISTRO']
 
 _LOG = logging.getLogger(__name__)
 
 STORAGES = ('mcap', 'sqlite3')
 """Storage plugins a bag can be written with."""
 
-METADATA_SIDECAR = 'run.yaml'
-"""Typed run metadata, written beside the storage file as soon as it is set."""
-
 TYPESTORE_DISTRO = Stores.ROS2_KILTED
 """The message definitions registered in new bags: the distribution the graph runs."""
 
 DEFAULT_FLUSH_PERIOD_S = 0.25
 
-MetadataValue = str | int | float | bool | None
-
-_QOS_PRESETS: dict[str, tuple[str, str, int]] = {
-    # name: (reliability, durability, keep_last depth)
-    'reliable': ('reliable', 'volatile', 10),
-    'best_effort': ('best_effort', 'volatile', 10),
-    'sensor_data': ('best_effort', 'volatile', 5),
-    'transient_local': ('reliable', 'transient_local', 1),
-}
+_STORAGE_ERRORS = (OSError, sqlite3.Error)
 
 
 @lru_cache(maxsize=1)
@@ -76,92 +97,48 @@ def ros_typestore() -> Typestore:
     return get_typestore(TYPESTORE_DISTRO)
 
 
-def qos_profile_yaml(*, reliability: str = 'reliable', durability: str = 'volatile',
-                     history: str = 'keep_last', depth: int = 10,
-                     avoid_ros_namespace_conventions: bool = False) -> str:
-    """One offered QoS profile as rosbag2 (metadata version 9) writes it.
+@dataclass(frozen=True)
+class BagFailure:
+    """Why a bag stopped taking messages.
 
-    Parameters
+    Attributes
     ----------
-    reliability, durability, history : str
-        Lower-case policy names as rclpy's enums spell them
-        (``QoSReliabilityPolicy.RELIABLE.name.lower()``).
-    depth : int
-        History depth (messages).
-    avoid_ros_namespace_conventions : bool
-        As in rclpy's ``QoSProfile``.
-
-    Returns
-    -------
-    str
-        YAML text accepted by :meth:`BagWriter.add_topic`.
+    reason : str
+        The error as the OS or SQLite reported it.
+    errno : int or None
+        ``errno`` of the ``OSError`` (``errno.ENOSPC``, ``errno.EFBIG``...), None for an
+        SQLite error.
+    sqlite_error : str or None
+        SQLite's name of its error (``SQLITE_FULL``, ``SQLITE_IOERR_WRITE``...; SQLite
+        does not pass the OS errno on), None for an ``OSError``.
+    during : str
+        ``add_topic``, ``flush`` or ``close``.
+    lost_messages : int
+        Messages of the flush that failed (written to the bag, then dropped with it).
     """
-    infinite = {'sec': 9223372036, 'nsec': 854775807}  # rosbag2's "infinite" duration
-    profile = {'history': history, 'depth': int(depth), 'reliability': reliability,
-               'durability': durability, 'deadline': infinite, 'lifespan': infinite,
-               'liveliness': 'automatic', 'liveliness_lease_duration': infinite,
-               'avoid_ros_namespace_conventions': bool(avoid_ros_namespace_conventions)}
-    return yaml.safe_dump([profile], sort_keys=False)
+
+    reason: str
+    errno: int | None
+    during: str
+    lost_messages: int
+    sqlite_error: str | None = None
+
+    def __str__(self) -> str:
+        return f'{self.reason} (during {self.during}; {self.lost_messages} messages lost)'
 
 
-def parse_qos_text(qos: str | None) -> list[Qos]:
-    """Offered QoS profiles from a preset name or rosbag2's YAML text.
-
-    Parameters
-    ----------
-    qos : str or None
-        ``None`` or ``''`` (no profile recorded), one of ``reliable``, ``best_effort``,
-        ``sensor_data``, ``transient_local``, or the YAML list rosbag2 stores in
-        ``offered_qos_profiles`` (metadata version 8 or 9).
-
-    Raises
-    ------
-    BagError
-        If the text is neither a preset nor a valid profile list.
-    """
-    if qos is None or not qos.strip():
-        return []
-    preset = _QOS_PRESETS.get(qos.strip())
-    text = qos if preset is None else qos_profile_yaml(
-        reliability=preset[0], durability=preset[1], depth=preset[2])
-    try:
-        return parse_qos(text)
-    except (ReaderError, KeyError, TypeError, ValueError, AttributeError) as err:
-        msg = (f'QoS {qos!r} is neither a preset ({", ".join(_QOS_PRESETS)}) nor a rosbag2 '
-               f'offered_qos_profiles list: {err!r}')
-        raise BagError(msg) from err
-
-
-def encode_metadata_value(value: MetadataValue) -> str:
-    """A metadata value as the string rosbag2's ``custom_data`` holds.
-
-    Strings stay as they are; numbers, booleans and ``None`` become JSON
-    (``0.7``, ``true``, ``null``) so :func:`decode_metadata_value` restores them.
-    """
-    if isinstance(value, str):
-        return value
-    if isinstance(value, float) and not math.isfinite(value):
-        msg = f'metadata value {value!r} is not a finite number'
-        raise BagError(msg)
-    if value is None or isinstance(value, (bool, int, float)):
-        return json.dumps(value)
-    msg = f'metadata value {value!r} is a {type(value).__name__}; use str, int, float or bool'
-    raise BagError(msg)
-
-
-def decode_metadata_value(text: str) -> MetadataValue:
-    """Inverse of :func:`encode_metadata_value` (a string reading as a number is a number)."""
-    try:
-        value = json.loads(text)
-    except ValueError:
-        return text
-    if value is None or isinstance(value, (bool, int, float)):
-        return value
-    return text
+@dataclass
+class _Topic:
+    name: str
+    msgtype: str
+    type_hash: str
+    offered_qos: list[dict[str, Any]]
+    storage_id: int
+    dropped: int = 0
 
 
 class BagWriter:
-    """Write raw CDR messages into a rosbag2 folder (MCAP or sqlite3), durably.
+    """Write raw CDR messages into a rosbag2 folder (MCAP or sqlite3).
 
     Parameters
     ----------
@@ -170,63 +147,69 @@ class BagWriter:
     storage : {'mcap', 'sqlite3'}
         Storage plugin (rosbag2's default is MCAP).
     flush_period_s : float
-        Close the pending MCAP chunk (commit the sqlite3 transaction) once this much log
+        Write the pending MCAP chunk (commit the sqlite3 transaction) once this much log
         time or wall-clock time has passed since the last flush (s). A SIGKILL loses at
         most about this much data. Must be > 0.
+    compression : {'none', 'zstd'}
+        zstd compression of the MCAP chunks (a quarter of the size for the loop's
+        messages, at no measurable CPU cost: ``benchmarks/bench_bag_writer.py``).
+        sqlite3 bags have no chunks and take only ``none``.
     typestore : Typestore, optional
         Where message definitions come from (default: :func:`ros_typestore`).
+    on_failure : callable, optional
+        Called once, with the :class:`BagFailure`, when the writer enters the failed
+        state: from the thread that wrote, with the writer's lock held (it may read the
+        writer; an exception it raises is logged, not passed on).
 
     Raises
     ------
     BagError
-        If the path exists, the storage is unknown, or the installed rosbags lacks the
-        storage internals this writer flushes through.
+        If the path exists or cannot be inspected, or an option is invalid.
 
     Notes
     -----
-    The storage file is created by :meth:`open` (called by ``__enter__``). All methods
-    take one lock, so subscription callbacks of a multi-threaded executor and a flush
-    timer may call them concurrently.
+    The folder and the storage file are created by :meth:`open` (called by
+    ``__enter__``). All methods take one lock, so subscription callbacks of a
+    multi-threaded executor and a flush timer may call them concurrently.
     """
 
     def __init__(self, path: str | Path, *, storage: str = 'mcap',
-                 flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
-                 typestore: Typestore | None = None) -> None:
+                 flush_period_s: float = DEFAULT_FLUSH_PERIOD_S, compression: str = 'none',
+                 typestore: Typestore | None = None,
+                 on_failure: Callable[[BagFailure], None] | None = None) -> None:
         self.path = Path(path)
-        if storage not in STORAGES:
-            msg = f'bag storage {storage!r} is not one of {", ".join(STORAGES)}'
-            raise BagError(msg)
-        if not (isinstance(flush_period_s, (int, float)) and math.isfinite(flush_period_s)
-                and flush_period_s > 0.0):
-            msg = f'flush_period_s = {flush_period_s!r} must be a finite number > 0'
-            raise BagError(msg)
-        if self.path.exists():
+        _check_options(storage, compression, flush_period_s)
+        if _exists(self.path):
             msg = f'bag path {self.path} exists already; BagWriter only creates new bags'
             raise BagError(msg)
         self.storage = storage
+        self.compression = compression
         self.flush_period_s = float(flush_period_s)
         self._flush_period_ns = int(self.flush_period_s * 1e9)
-        self._typestore = typestore if typestore is not None else ros_typestore()
-        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-        try:
-            self._writer = Writer(self.path, version=Writer.VERSION_LATEST,
-                                  storage_plugin=plugin)
-        except WriterError as err:
-            msg = f'cannot create bag {self.path}: {err}'
-            raise BagError(msg) from err
+        self._typestore = typestore
+        self._on_failure = on_failure
         self._lock = threading.RLock()
-        self._connections: dict[str, Connection] = {}
-        self._counts: dict[str, int] = {}
+        self._topics: dict[str, _Topic] = {}
+        self._schema_ids: dict[str, int] = {}
         self._metadata: dict[str, MetadataValue] = {}
-        self._is_open = False
-        self._closed = False
-        self._pending = 0
-        self._pending_first_log_ns = 0
+        self._mcap: McapStorage | None = None
+        self._sqlite: Sqlite3Storage | None = None
+        self._state = 'new'
+        self._pending_first_log_ns: int | None = None
         self._last_flush_wall = time.monotonic()
+        self.failure: BagFailure | None = None
+        """Why the bag stopped taking messages; None while it works."""
+        self.needs_repair = False
+        """After close: no metadata.yaml could be written; ``repair`` completes the bag."""
         self.flush_count = 0
-        """How many times a chunk was closed or a transaction committed."""
+        """How many chunks were written or transactions committed."""
 
     # -- lifecycle ---------------------------------------------------------------------
+
+    @property
+    def storage_path(self) -> Path:
+        """The storage file: ``<path>/<name>_0.mcap`` or ``<path>/<name>_0.db3``."""
+        return self.path / storage_file_name(self.path.name, self.storage)
 
     def open(self) -> None:
         """Create the folder and the storage file.
@@ -234,48 +217,52 @@ class BagWriter:
         Raises
         ------
         BagError
-            If the folder cannot be created or was opened before.
+            If the folder or the file cannot be created, or the writer was opened before.
         """
         with self._lock:
-            if self._is_open or self._closed:
+            if self._state != 'new':
                 msg = f'bag {self.path} was opened before; a BagWriter opens once'
                 raise BagError(msg)
             try:
-                self._writer.open()
-            except (WriterError, OSError) as err:
-                msg = f'cannot create bag {self.path}: {err}'
+                self.path.mkdir(parents=True)
+            except FileExistsError as err:
+                msg = f'bag path {self.path} exists already; BagWriter only creates new bags'
                 raise BagError(msg) from err
-            storage = self._writer.storage
-            if not isinstance(storage, (McapWriter, Sqlite3Writer)) or (
-                    isinstance(storage, McapWriter) and not hasattr(storage, 'close_chunk')):
-                self._writer.abort()
-                msg = (f'the installed rosbags ({type(storage).__name__}) lacks the storage '
-                       f'internals BagWriter flushes through; pin rosbags 0.11')
-                raise BagError(msg)
-            self._is_open = True
+            except (OSError, ValueError) as err:
+                msg = f'cannot create bag folder {self.path}: {_why(err)}'
+                raise BagError(msg) from err
+            try:
+                if self.storage == 'mcap':
+                    self._mcap = McapStorage(self.storage_path, compression=self.compression)
+                else:
+                    self._sqlite = Sqlite3Storage(self.storage_path)
+                if self._metadata:
+                    write_sidecar(self.path, self._metadata)
+            except _STORAGE_ERRORS as err:
+                self._remove_new_folder()
+                msg = f'cannot create bag {self.storage_path}: {_why(err)}'
+                raise BagError(msg) from err
+            self._state = 'open'
             self._last_flush_wall = time.monotonic()
-            if self._metadata:
-                self._write_sidecar()
 
     def close(self) -> None:
-        """Flush, write the index (MCAP summary or sqlite3 metadata) and metadata.yaml.
+        """Write what is pending, the index and metadata.yaml; closing twice is harmless.
 
-        Closing twice is harmless.
+        On a full disk the bag is closed as far as it goes (see the module notes): check
+        :attr:`failed` and :attr:`needs_repair` afterwards. Never raises for that.
         """
         with self._lock:
-            if self._closed:
+            if self._state == 'closed':
                 return
-            if not self._is_open:
-                self._closed = True
+            was_open, self._state = self._state == 'open', 'closed'
+            if not was_open:
                 return
-            try:
-                self._writer.close()
-            except (WriterError, OSError) as err:
-                msg = f'cannot close bag {self.path}: {err}'
-                raise BagError(msg) from err
-            finally:
-                self._closed = True
-                self._is_open = False
+            if self.failure is None:
+                self._flush_storage('close')
+            if self._mcap is not None:
+                self._close_mcap(self._mcap)
+            elif self._sqlite is not None:
+                self._close_sqlite(self._sqlite)
 
     def __enter__(self) -> BagWriter:
         self.open()
@@ -310,43 +297,24 @@ class BagWriter:
         Raises
         ------
         BagError
-            If the bag is not open, the topic exists, or the type is unknown.
+            If the bag is not open, the topic exists, or the type is unknown. A storage
+            error puts the writer in the failed state instead.
         """
         with self._lock:
             self._check_open()
-            if not isinstance(name, str) or not name.startswith('/'):
-                msg = f'topic name {name!r} must be an absolute name starting with /'
-                raise BagError(msg)
-            if name in self._connections:
-                msg = f'topic {name} was added to bag {self.path} before'
-                raise BagError(msg)
-            profiles = parse_qos_text(qos)
-            if (msgdef is None) != (type_hash is None):
-                msg = f'topic {name}: give both msgdef and type_hash, or neither'
-                raise BagError(msg)
-            if msgdef is None and msgtype not in self._typestore.fielddefs:
-                msg = (f'topic {name}: message type {msgtype!r} is not in the '
-                       f'{TYPESTORE_DISTRO.value} typestore')
-                raise BagError(msg)
-            try:
-                if msgdef is not None:
-                    conn = self._writer.add_connection(name, msgtype, msgdef=msgdef,
-                                                       rihs01=type_hash,
-                                                       offered_qos_profiles=profiles)
-                else:
-                    conn = self._writer.add_connection(name, msgtype, typestore=self._typestore,
-                                                       offered_qos_profiles=profiles)
-            except (WriterError, KeyError, ValueError) as err:
-                msg = f'cannot add topic {name} ({msgtype}) to bag {self.path}: {err}'
-                raise BagError(msg) from err
-            self._connections[name] = conn
-            self._counts[name] = 0
-            # Topics and definitions must reach the file before any message does, or a
-            # killed sqlite3 bag would hold messages of unknown topics.
-            self.flush()
+            self._check_new_topic(name, msgdef, type_hash)
+            profiles = parse_qos_profiles(qos)
+            msgdef, type_hash = self._definition(name, msgtype, msgdef, type_hash)
+            topic = _Topic(name, msgtype, type_hash, profiles, 0)
+            if self.failure is None:
+                try:
+                    topic.storage_id = self._register(topic, msgdef)
+                except _STORAGE_ERRORS as err:
+                    self._fail(err, 'add_topic')
+            self._topics[name] = topic
 
     def set_metadata(self, mapping: Mapping[str, MetadataValue]) -> None:
-        """Merge run metadata (controller type, alpha, scenario, mode...).
+        """Merge run metadata (controller type, alpha, scenario, mode, time_base...).
 
         Values are str, int, float, bool or None. They go to ``custom_data`` of
         metadata.yaml at close and, at once, to the sidecar ``run.yaml``.
@@ -354,25 +322,25 @@ class BagWriter:
         Raises
         ------
         BagError
-            On a non-string key or an unsupported value.
+            On a non-string key, an unsupported value, a closed bag, or when run.yaml
+            cannot be written.
         """
         with self._lock:
-            if self._closed:
+            if self._state == 'closed':
                 msg = f'bag {self.path} is closed; set metadata before close()'
                 raise BagError(msg)
             for key, value in mapping.items():
                 if not isinstance(key, str) or not key:
                     msg = f'metadata key {key!r} must be a non-empty string'
                     raise BagError(msg)
-                text = encode_metadata_value(value)
-                try:
-                    self._writer.set_custom_data(key, text)
-                except WriterError as err:
-                    msg = f'metadata {key} = {value!r} rejected: {err}'
-                    raise BagError(msg) from err
+                encode_metadata_value(value)
                 self._metadata[key] = value
-            if self._is_open:
-                self._write_sidecar()
+            if self._state == 'open':
+                try:
+                    write_sidecar(self.path, self._metadata)
+                except OSError as err:
+                    msg = f'cannot write run metadata {self.path / METADATA_SIDECAR}: {err}'
+                    raise BagError(msg) from err
 
     @property
     def metadata(self) -> dict[str, MetadataValue]:
@@ -381,13 +349,32 @@ class BagWriter:
 
     @property
     def message_counts(self) -> dict[str, int]:
-        """Messages written per topic so far (a copy)."""
-        return dict(self._counts)
+        """Messages in the bag per topic: written and not lost (after close: the file's)."""
+        with self._lock:
+            durable, pending = self._storage_counts()
+            return {name: durable.get(t.storage_id, 0) + pending.get(t.storage_id, 0)
+                    for name, t in self._topics.items()}
+
+    @property
+    def dropped_counts(self) -> dict[str, int]:
+        """Messages per topic lost to a storage failure (pending ones and later writes)."""
+        with self._lock:
+            return {name: t.dropped for name, t in self._topics.items()}
+
+    @property
+    def dropped_messages(self) -> int:
+        """Messages lost to a storage failure, all topics."""
+        return sum(self.dropped_counts.values())
+
+    @property
+    def failed(self) -> bool:
+        """Whether a storage error stopped the recording (see :attr:`failure`)."""
+        return self.failure is not None
 
     @property
     def topics(self) -> tuple[str, ...]:
         """Registered topic names, in the order they were added."""
-        return tuple(self._connections)
+        return tuple(self._topics)
 
     # -- writing -----------------------------------------------------------------------
 
@@ -406,114 +393,252 @@ class BagWriter:
         Raises
         ------
         BagError
-            On an unknown topic, non-bytes data, a bad time or a closed bag.
+            On an unknown topic, non-bytes data, a bad time or a closed bag. After a
+            storage failure messages are counted as dropped, without an exception.
         """
         with self._lock:
-            conn = self._connections.get(topic)
-            if conn is None:
+            entry = self._topics.get(topic)
+            if entry is None:
                 self._check_open()
-                known = ', '.join(self._connections) or 'none'
+                known = ', '.join(self._topics) or 'none'
                 msg = (f'topic {topic!r} was never added to bag {self.path} (known: {known}); '
                        f'call add_topic() first')
                 raise BagError(msg)
-            if not isinstance(data, (bytes, bytearray, memoryview)):
-                msg = (f'message data for {topic} is a {type(data).__name__}; BagWriter takes '
-                       f'serialised CDR bytes (bytes, bytearray or memoryview)')
-                raise BagError(msg)
-            if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or \
-                    not 0 <= log_time_ns < 2**63:
-                msg = f'log_time_ns = {log_time_ns!r} for {topic} must be an int in [0, 2**63)'
-                raise BagError(msg)
-            if not self._is_open:
-                self._check_open()
-            try:
-                self._write_whole(conn, log_time_ns,
-                                  memoryview(data) if isinstance(data, bytearray) else data)
-            except (WriterError, OSError, sqlite3.Error) as err:
-                msg = f'cannot write to bag {self.path}: {err}'
-                raise BagError(msg) from err
-            self._counts[topic] += 1
-            if self._pending == 0:
+            _check_message(topic, log_time_ns, data)
+            self._check_open()
+            if self.failure is not None:
+                entry.dropped += 1
+                return
+            if not isinstance(data, bytes):
+                data = bytes(data)
+            if self._mcap is not None:
+                self._mcap.write(entry.storage_id, log_time_ns, data)
+            elif self._sqlite is not None:
+                self._sqlite.write(entry.storage_id, log_time_ns, data)
+            if self._pending_first_log_ns is None:
                 self._pending_first_log_ns = log_time_ns
-            self._pending += 1
             if abs(log_time_ns - self._pending_first_log_ns) >= self._flush_period_ns or \
                     time.monotonic() - self._last_flush_wall >= self.flush_period_s:
-                self.flush()
+                self._flush_storage('flush')
 
     def flush(self) -> None:
-        """Close the pending MCAP chunk (or commit) and hand the bytes to the OS.
+        """Write the pending MCAP chunk (or commit) and hand the bytes to the OS.
 
         ``write`` calls this on its own; a recorder may also call it from a timer so a
-        quiet graph does not leave messages in memory.
+        quiet graph does not leave messages in memory. Does nothing after a failure.
+
+        Raises
+        ------
+        BagError
+            If the bag is not open.
         """
         with self._lock:
             self._check_open()
-            storage = self._writer.storage
-            try:
-                if isinstance(storage, McapWriter):
-                    if storage.chunk.msgs:
-                        storage.close_chunk()
-                    storage.bio.flush()
-                elif isinstance(storage, Sqlite3Writer):
-                    storage.conn.commit()
-            except (OSError, ValueError, sqlite3.Error) as err:
-                msg = f'cannot flush bag {self.path}: {err}'
-                raise BagError(msg) from err
-            self._pending = 0
-            self._last_flush_wall = time.monotonic()
-            self.flush_count += 1
+            if self.failure is None:
+                self._flush_storage('flush')
 
     # -- helpers -----------------------------------------------------------------------
 
-    def _write_whole(self, conn: Connection, log_time_ns: int, data: bytes | memoryview) -> None:
-        """Write one message, or none of it, whatever interrupts the write.
-
-        rosbags' MCAP writer indexes a message before it writes the record into the
-        pending chunk. An exception in between, such as the KeyboardInterrupt a SIGINT
-        raises in whatever callback is running, would leave an index entry past the
-        chunk's records, and readers that trust the index fail on that chunk. Here
-        the partial message is taken out again before the exception goes on.
-        """
-        storage = self._writer.storage
-        if not isinstance(storage, McapWriter):
-            self._writer.write(conn, log_time_ns, data)  # sqlite3: one INSERT, atomic
-            return
-        chunk = storage.chunk
-        start = chunk.bio.tell()
-        indexed = len(chunk.msgs[conn.id])
+    def _flush_storage(self, during: str) -> None:
         try:
-            self._writer.write(conn, log_time_ns, data)
-        except BaseException:
-            # A record is op (1 byte) + length (8) + channel, sequence, two times (22)
-            # + data. A whole one stays, as does a chunk rosbags closed meanwhile.
-            size = data.nbytes if isinstance(data, memoryview) else len(data)
-            entries = chunk.msgs[conn.id]
-            if storage.chunk is chunk and chunk.bio.tell() != start + 31 + size:
-                if len(entries) > indexed:  # counted and indexed, but not (all) written
-                    del entries[indexed:]
-                    storage.channel_stats[conn.id] -= 1
-                chunk.bio.truncate(start)
-                chunk.bio.seek(start)
-            raise
+            if self._mcap is not None:
+                written = self._mcap.flush()
+            elif self._sqlite is not None:
+                written = self._sqlite.flush()
+            else:
+                written = False
+        except _STORAGE_ERRORS as err:
+            self._fail(err, during)
+            return
+        self._pending_first_log_ns = None
+        self._last_flush_wall = time.monotonic()
+        if written:
+            self.flush_count += 1
+
+    def _fail(self, err: BaseException, during: str) -> None:
+        """Enter the failed state: drop the pending messages, cut the file back."""
+        pending = self._pending_by_topic()
+        try:
+            if self._mcap is not None:
+                self._mcap.discard_pending()
+            elif self._sqlite is not None:
+                self._sqlite.discard_pending()
+        except OSError as cut:
+            _LOG.error('bag %s: cannot cut the storage file back: %s', self.path, cut)
+        for name, count in pending.items():
+            self._topics[name].dropped += count
+        self.failure = BagFailure(
+            reason=_why(err), during=during, lost_messages=sum(pending.values()),
+            errno=err.errno if isinstance(err, OSError) else None,
+            sqlite_error=getattr(err, 'sqlite_errorname', None) if isinstance(
+                err, sqlite3.Error) else None)
+        _LOG.error('bag %s stopped recording: %s', self.path, self.failure)
+        if self._on_failure is not None:
+            try:
+                self._on_failure(self.failure)
+            except Exception:  # a reporting callback must not end the recording
+                _LOG.exception('bag %s: on_failure callback raised', self.path)
+
+    def _register(self, topic: _Topic, msgdef: str) -> int:
+        qos_text = qos_profiles_text(topic.offered_qos)
+        schema_id = self._schema_ids.get(topic.msgtype)
+        if self._mcap is not None:
+            if schema_id is None:
+                schema_id = self._mcap.add_schema(topic.msgtype, 'ros2msg', msgdef.encode())
+                self._schema_ids[topic.msgtype] = schema_id
+            return self._mcap.add_channel(topic.name, schema_id, {
+                'offered_qos_profiles': qos_text, 'topic_type_hash': topic.type_hash})
+        assert self._sqlite is not None
+        if schema_id is None:
+            self._sqlite.add_definition(topic.msgtype, 'ros2msg', msgdef, topic.type_hash)
+            self._schema_ids[topic.msgtype] = len(self._schema_ids) + 1
+        return self._sqlite.add_topic(topic.name, topic.msgtype, qos_text, topic.type_hash)
+
+    def _definition(self, name: str, msgtype: str, msgdef: str | None,
+                    type_hash: str | None) -> tuple[str, str]:
+        if msgdef is not None and type_hash is not None:
+            return msgdef, type_hash
+        store = self._typestore if self._typestore is not None else ros_typestore()
+        if msgtype not in store.fielddefs:
+            msg = (f'topic {name}: message type {msgtype!r} is not in the '
+                   f'{TYPESTORE_DISTRO.value} typestore')
+            raise BagError(msg)
+        text, _ = store.generate_msgdef(msgtype, ros_version=2)
+        return str(text), str(store.hash_rihs01(msgtype))
+
+    def _check_new_topic(self, name: str, msgdef: str | None, type_hash: str | None) -> None:
+        if not isinstance(name, str) or not name.startswith('/'):
+            msg = f'topic name {name!r} must be an absolute name starting with /'
+            raise BagError(msg)
+        if name in self._topics:
+            msg = f'topic {name} was added to bag {self.path} before'
+            raise BagError(msg)
+        if (msgdef is None) != (type_hash is None):
+            msg = f'topic {name}: give both msgdef and type_hash, or neither'
+            raise BagError(msg)
+
+    def _storage_counts(self) -> tuple[dict[int, int], dict[int, int]]:
+        storage = self._mcap if self._mcap is not None else self._sqlite
+        if storage is None:
+            return {}, {}
+        return dict(storage.durable_counts), storage.pending_counts()
+
+    def _pending_by_topic(self) -> dict[str, int]:
+        _, pending = self._storage_counts()
+        return {name: pending[t.storage_id] for name, t in self._topics.items()
+                if pending.get(t.storage_id)}
+
+    def _information(self, counts: Mapping[int, int], start_ns: int | None,
+                     end_ns: int | None) -> dict[str, Any]:
+        # Topics the storage file holds: one whose registration failed is not in it.
+        entries = [TopicEntry(name=t.name, msgtype=t.msgtype, type_hash=t.type_hash,
+                              offered_qos=t.offered_qos,
+                              message_count=counts.get(t.storage_id, 0))
+                   for t in self._topics.values() if t.storage_id]
+        custom = {k: encode_metadata_value(v) for k, v in self._metadata.items()}
+        return bagfile_information(storage=self.storage, file_name=self.storage_path.name,
+                                   topics=entries, start_ns=start_ns, end_ns=end_ns,
+                                   custom_data=custom)
+
+    def _close_mcap(self, storage: McapStorage) -> None:
+        info = self._information(storage.durable_counts, storage.durable_start_ns,
+                                 storage.durable_end_ns)
+        outcome = storage.finish({'serialized_metadata': information_text(info)})
+        if outcome == FINISHED_TORN:
+            self._incomplete(f'{self.storage_path.name} has no footer')
+            return
+        if outcome == FINISHED_UNINDEXED:
+            _LOG.error('bag %s: no room for the MCAP summary; readers scan the file, '
+                       '`repair` rebuilds the index', self.path)
+        self._write_metadata(info)
+
+    def _close_sqlite(self, storage: Sqlite3Storage) -> None:
+        counts = dict(storage.durable_counts)
+        if self.failure is not None:
+            try:
+                counts = {**{t.storage_id: 0 for t in self._topics.values()},
+                          **storage.stored_counts()}
+            except sqlite3.Error as err:
+                _LOG.error('bag %s: cannot count the stored messages: %s', self.path, err)
+        info = self._information(counts, storage.durable_start_ns, storage.durable_end_ns)
+        storage.finish(information_text(info))
+        self._write_metadata(info)
+
+    def _write_metadata(self, info: Mapping[str, Any]) -> None:
+        try:
+            write_metadata_file(self.path, info)
+        except OSError as err:
+            self._incomplete(f'metadata.yaml cannot be written ({_why(err)})')
+
+    def _incomplete(self, what: str) -> None:
+        self.needs_repair = True
+        _LOG.error('bag %s is incomplete: %s; `repair %s` completes it', self.path, what,
+                   self.path)
 
     def _check_open(self) -> None:
-        if self._closed:
+        if self._state == 'closed':
             msg = f'bag {self.path} is closed'
             raise BagError(msg)
-        if not self._is_open:
+        if self._state != 'open':
             msg = f'bag {self.path} is not open; use it as a context manager or call open()'
             raise BagError(msg)
 
-    def _write_sidecar(self) -> None:
-        target = self.path / METADATA_SIDECAR
-        tmp = target.with_suffix('.yaml.tmp')
-        text = yaml.safe_dump({'custom_data': self._metadata}, sort_keys=True)
+    def _remove_new_folder(self) -> None:
+        for child in self.path.iterdir():
+            try:
+                child.unlink()
+            except OSError:
+                pass
         try:
-            tmp.write_text(text, encoding='utf-8')
-            os.replace(tmp, target)
-        except OSError as err:
-            msg = f'cannot write run metadata {target}: {err}'
-            raise BagError(msg) from err
+            self.path.rmdir()
+        except OSError:
+            pass
+
+
+def _check_options(storage: str, compression: str, flush_period_s: float) -> None:
+    if storage not in STORAGES:
+        msg = f'bag storage {storage!r} is not one of {", ".join(STORAGES)}'
+        raise BagError(msg)
+    if compression not in COMPRESSIONS:
+        msg = f'bag compression {compression!r} is not one of {", ".join(COMPRESSIONS)}'
+        raise BagError(msg)
+    if compression != 'none' and storage != 'mcap':
+        msg = (f'bag compression {compression!r} needs the mcap storage (chunk compression); '
+               f'{storage} bags are written uncompressed')
+        raise BagError(msg)
+    if isinstance(flush_period_s, bool) or not (
+            isinstance(flush_period_s, (int, float)) and math.isfinite(flush_period_s)
+            and flush_period_s > 0.0):
+        msg = f'flush_period_s = {flush_period_s!r} must be a finite number > 0'
+        raise BagError(msg)
+
+
+def _exists(path: Path) -> bool:
+    if '\x00' in str(path):
+        msg = f'cannot use bag path {str(path)!r}: it holds a NUL byte'
+        raise BagError(msg)
+    try:
+        return path.exists()
+    except (OSError, ValueError) as err:
+        msg = f'cannot use bag path {path}: {_why(err)}'
+        raise BagError(msg) from err
+
+
+def _check_message(topic: str, log_time_ns: int, data: object) -> None:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        msg = (f'message data for {topic} is a {type(data).__name__}; BagWriter takes '
+               f'serialised CDR bytes (bytes, bytearray or memoryview)')
+        raise BagError(msg)
+    if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or \
+            not 0 <= log_time_ns < 2**63:
+        msg = f'log_time_ns = {log_time_ns!r} for {topic} must be an int in [0, 2**63)'
+        raise BagError(msg)
+
+
+def _why(err: BaseException) -> str:
+    if isinstance(err, OSError) and err.strerror:
+        return err.strerror
+    return str(err) or type(err).__name__
 
 
 def type_hash_of(msgtype: str, msgdef: str) -> str:
@@ -527,7 +652,7 @@ def type_hash_of(msgtype: str, msgdef: str) -> str:
     store = get_typestore(Stores.EMPTY)
     try:
         store.register(get_types_from_msg(msgdef, msgtype))
-        return store.hash_rihs01(msgtype)
+        return str(store.hash_rihs01(msgtype))
     except Exception as err:  # rosbags raises several parser errors
         msg = f'cannot parse the definition of {msgtype}: {err}'
         raise BagError(msg) from err

@@ -267,6 +267,9 @@ class RecorderConfig:
     bag_path: str = param('', '', 'Bag folder to create ("" = bags/cip_<date>_<time>); it must '
                           'not exist')
     storage: str = param('mcap', '', 'rosbag2 storage plugin', choices=('mcap', 'sqlite3'))
+    compression: str = param('none', '', 'Chunk compression of an MCAP bag (zstd: about a '
+                             'quarter of the size, docs/benchmarks.md); sqlite3 takes none',
+                             choices=('none', 'zstd'))
     flush_period_s: float = param(0.25, 's', 'Close an MCAP chunk / commit a transaction this '
                                   'often; bounds the loss after a SIGKILL', low=0.01, high=10.0)
     metadata_json: str = param('{}', '', 'Run description stored in the bag (JSON object: '
@@ -277,7 +280,7 @@ class RecorderConfig:
                                    low=0.0, high=3600.0)
     settle_s: float = param(0.5, 's', 'Once every recorded topic has its publisher, how long to '
                             'wait before subscribing to encoder/counts (the plant waits for that '
-                            'subscription): the time the publishers take to see the recorder\'s '
+                            "subscription): the time the publishers take to see the recorder's "
                             'subscriptions', low=0.0, high=60.0)
 
 
@@ -292,7 +295,8 @@ class PlantEffects:
 
     tip_mass_kg: float = param(0.0, 'kg', "Point mass at the pendulum tip (the paper's nuts), "
                                'at 2 L from the pivot: it moves the centre of mass and adds to '
-                               'the mass and the inertia', low=0.0, high=10.0)
+                               'the mass and the inertia (config/nuts_on_tip.yaml holds the '
+                               'fitted value)', low=0.0, high=10.0)
     coulomb_friction_n_m: float = param(0.0, 'N m', 'Coulomb friction torque of the pivot (on top '
                                         'of the viscous plant.damping_n_m_s); it also holds the '
                                         'pendulum at rest while gravity and the cart pull less',
@@ -601,6 +605,10 @@ def check_consistent(config: Config) -> None:
         if getattr(config.encoder, name) not in (-1.0, 1.0):
             raise ConfigError(f'encoder.{name} = {getattr(config.encoder, name)!r} must be '
                               f'+1 or -1')
+    recorder = config.recorder
+    if recorder.storage == 'sqlite3' and recorder.compression != 'none':
+        raise ConfigError(f'recorder.compression = {recorder.compression!r} needs '
+                          f'recorder.storage = mcap (sqlite3 bags have no chunks to compress)')
 
 
 def to_flat(config: Config) -> dict[str, Any]:

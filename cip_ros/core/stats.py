@@ -36,47 +36,82 @@ def percentile(values: Sequence[float] | ArrayLike, q: float) -> float:
 
 
 class LatencyHistogram:
-    """Counts of non-negative durations in fixed bins: bounded memory for hours of samples.
+    """Counts of durations in fixed bins: bounded memory for hours of samples.
 
     Parameters
     ----------
     bin_ns : int
-        Bin width (ns); a percentile is exact to within one bin.
+        Bin width (ns) below ``max_ns``: a percentile there is exact to within one bin.
     max_ns : int
-        Values at or above this go into one overflow bin (reported as ``max_ns``).
+        Beyond this, bins widen with the value: each doubling of the duration is split
+        into ``octave_bins`` bins, so a percentile there is exact to ``1 / octave_bins``
+        of its value (0.1 % by default), up to ``max_ns * 2**OCTAVES``.
+    octave_bins : int
 
-    Negative values (clock steps) count in the first bin.
+    A percentile is the lower edge of the bin of the nearest-rank sample; ``largest_ns``
+    is exact. Negative values (clock steps) count in the first bin.
     """
 
-    def __init__(self, bin_ns: int = 1_000, max_ns: int = 100_000_000) -> None:
-        if bin_ns <= 0 or max_ns <= bin_ns:
-            raise ValueError(f'bin_ns = {bin_ns} must be > 0 and max_ns = {max_ns} > bin_ns')
+    OCTAVES = 40
+
+    def __init__(self, bin_ns: int = 1_000, max_ns: int = 100_000_000,
+                 octave_bins: int = 1024) -> None:
+        if bin_ns <= 0 or max_ns <= bin_ns or octave_bins < 1:
+            raise ValueError(f'bin_ns = {bin_ns} must be > 0, max_ns = {max_ns} > bin_ns and '
+                             f'octave_bins = {octave_bins} >= 1')
         self.bin_ns = int(bin_ns)
         self.max_ns = int(max_ns)
-        self._bins = max_ns // bin_ns
-        self.counts: NDArray[np.int64] = np.zeros(self._bins + 1, dtype=np.int64)
+        self.octave_bins = int(octave_bins)
+        self._linear = self.max_ns // self.bin_ns
+        self.counts: NDArray[np.int64] = np.zeros(
+            self._linear + self.OCTAVES * self.octave_bins, dtype=np.int64)
         self.count = 0
         self.largest_ns = 0
 
+    def _indices(self, values_ns: NDArray[np.int64]) -> NDArray[np.intp]:
+        values = np.maximum(values_ns, 0)
+        index = (values // self.bin_ns).astype(np.intp)
+        high = values >= self.max_ns
+        if np.any(high):
+            ratio = values[high] / self.max_ns  # >= 1
+            octave = np.minimum(np.floor(np.log2(ratio)), self.OCTAVES - 1)
+            sub = np.floor((ratio / 2.0**octave - 1.0) * self.octave_bins)
+            index[high] = (self._linear + octave * self.octave_bins
+                           + np.minimum(sub, self.octave_bins - 1)).astype(np.intp)
+        return index
+
     def add(self, value_ns: int) -> None:
         """Count one duration (ns)."""
-        index = value_ns // self.bin_ns
-        if index < 0:
-            index = 0
-        elif index > self._bins:
-            index = self._bins
-        self.counts[index] += 1
+        if 0 <= value_ns < self.max_ns:
+            self.counts[value_ns // self.bin_ns] += 1
+        else:
+            self.counts[self._indices(np.array([value_ns], dtype=np.int64))[0]] += 1
         self.count += 1
         if value_ns > self.largest_ns:
             self.largest_ns = value_ns
 
+    def add_many(self, values_ns: ArrayLike) -> None:
+        """Count every duration (ns) of an array."""
+        values = np.asarray(values_ns, dtype=np.int64).ravel()
+        if not values.size:
+            return
+        self.counts += np.bincount(self._indices(values), minlength=self.counts.size)
+        self.count += int(values.size)
+        self.largest_ns = max(self.largest_ns, int(values.max()))
+
+    def _lower_edge(self, index: int) -> float:
+        if index < self._linear:
+            return float(index * self.bin_ns)
+        octave, sub = divmod(index - self._linear, self.octave_bins)
+        return self.max_ns * 2.0**octave * (1.0 + sub / self.octave_bins)
+
     def percentile_ns(self, q: float) -> float:
-        """Nearest-rank q-th percentile (ns, the bin's lower edge); NaN when empty."""
+        """Nearest-rank q-th percentile (ns, the lower edge of its bin); NaN when empty."""
         if self.count == 0:
             return math.nan
         k = nearest_rank(self.count, q)
         index = int(np.searchsorted(np.cumsum(self.counts), k + 1))
-        return float(min(index * self.bin_ns, self.max_ns))
+        return self._lower_edge(index)
 
     def reset(self) -> None:
         """Forget every value."""

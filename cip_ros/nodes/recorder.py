@@ -35,7 +35,7 @@ from rclpy.subscription import Subscription
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from cip_ros.bags import BagWriter, qos_profile_yaml
+from cip_ros.bags import BagFailure, BagWriter, qos_profile_yaml
 from cip_ros.bags.errors import BagError
 from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError
@@ -85,13 +85,12 @@ class Recorder(CipNode):
         self.failed: str | None = None
         self.dropped_messages = 0
         path = Path(config.bag_path or time.strftime('bags/cip_%Y%m%d_%H%M%S'))
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise BagError(f'cannot create the folder of bag {path}: {err}') from err
-        self.bag = BagWriter(path, storage=config.storage, flush_period_s=config.flush_period_s)
+        self.bag = BagWriter(path, storage=config.storage, flush_period_s=config.flush_period_s,
+                             compression=config.compression, on_failure=self._on_bag_failure)
         self.bag.open()
-        metadata = {**self.params.prepared, 'time_base': 'sim' if self.sim_time else 'wall'}
+        # The sample rate lets the analysis count dropped samples without keeping every gap.
+        metadata = {'sample_rate_hz': self.params.config.sample_rate_hz,
+                    **self.params.prepared, 'time_base': 'sim' if self.sim_time else 'wall'}
         self.bag.set_metadata(metadata)
         self._log_time: Callable[[], int] = (
             (lambda: self.get_clock().now().nanoseconds) if self.sim_time else time.time_ns)
@@ -143,19 +142,16 @@ class Recorder(CipNode):
             if self.failed is not None:
                 self.dropped_messages += 1
                 return
-            try:
-                bag.write(name, log_time(), data)
-            except BagError as err:
-                self._lost(str(err))
+            bag.write(name, log_time(), data)  # a storage failure calls _on_bag_failure
         return write
 
     def _flush(self) -> None:
-        if self.failed is not None:
-            return
-        try:
+        if self.failed is None:
             self.bag.flush()
-        except BagError as err:
-            self._lost(str(err))
+
+    def _on_bag_failure(self, failure: BagFailure) -> None:
+        self._lost(f'{failure.reason} (while {failure.during}; {failure.lost_messages} '
+                   f'messages of the last flush lost)')
 
     def _lost(self, reason: str) -> None:
         """The bag cannot be written: stop recording; the loop runs on."""

@@ -14,15 +14,17 @@ import logging
 from pathlib import Path
 import sys
 
-from cip_ros.analysis.bagdata import load_run, RunData
-from cip_ros.analysis.report import (
+from cip_ros.analysis import (
     analyze_run,
+    load_run,
     markdown_table,
     plot_runs,
     RunAnalysis,
+    RunData,
     to_csv,
     to_json,
 )
+from cip_ros.analysis.indices import STATE_TOPICS
 from cip_ros.core.errors import CipError
 
 
@@ -32,6 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 bag folders')
     parser.add_argument('--window', nargs=2, type=float, metavar=('START', 'END'),
                         help='time window of the indices (s on the run time axis)')
+    parser.add_argument('--state', choices=tuple(STATE_TOPICS),
+                        help='topic the indices are computed from (default: the ground truth '
+                             'when recorded, else state_estimate; joint_states: the encoder '
+                             'reading, as on a rig)')
     parser.add_argument('--json', action='store_true',
                         help='print JSON instead of the Markdown table')
     parser.add_argument('--csv', metavar='FILE', help='write one CSV row per run')
@@ -57,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         for bag in args.bags:
             run = load_run(bag)
             runs.append(run)
-            analyses.append(analyze_run(run, window=(window[0], window[1]) if window else None))
+            analyses.append(analyze_run(run, window=(window[0], window[1]) if window else None,
+                                        state=args.state))
         table = markdown_table(analyses, paper=not args.no_paper)
         if args.markdown:
             _write(Path(args.markdown), table)

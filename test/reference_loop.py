@@ -23,6 +23,9 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm, solve_continuous_are, solve_discrete_are
 
+# numpy 2 renamed trapz (numpy 1.26, Ubuntu 24.04's, has only the old name).
+trapezoid = getattr(np, 'trapezoid', None) or np.trapz
+
 
 @dataclass(frozen=True)
 class Rig:
@@ -141,9 +144,9 @@ class ReferenceRun:
 
     def indices(self) -> dict[str, float]:
         """IAE_x, IAE_theta, IAC (eqs. 22-24), numpy's trapezoid rule."""
-        return {'iae_x': float(np.trapezoid(np.abs(self.state[:, 0]), self.t)),
-                'iae_theta': float(np.trapezoid(np.abs(self.state[:, 2]), self.t)),
-                'iac': float(np.trapezoid(np.abs(self.u), self.t))}
+        return {'iae_x': float(trapezoid(np.abs(self.state[:, 0]), self.t)),
+                'iae_theta': float(trapezoid(np.abs(self.state[:, 2]), self.t)),
+                'iac': float(trapezoid(np.abs(self.u), self.t))}
 
 
 def disturbance(t: float, segments: list[dict[str, Any]]) -> float:

@@ -22,10 +22,10 @@ from rclpy.task import Future
 from sensor_msgs.msg import JointState
 
 from cip_ros import conversions as conv
-from cip_ros.core.config import Config
+from cip_ros.core.config import Config, load_config, PlantEffects
 from cip_ros.core.records import JointPositions, StepperCommand
 from cip_ros.core.runner import run_closed_loop
-from cip_ros.core.scenarios import Scenario
+from cip_ros.core.scenarios import config_dir, Scenario
 from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.plant_sim import PlantSim
@@ -66,6 +66,20 @@ def test_lockstep_graph_equals_offline_runner(monkeypatch: pytest.MonkeyPatch,
     ref = run_closed_loop(config, stabilization, duration_s=4.0)
     assert truth.shape == ref.true_state.shape
     # Sample by sample, to the last bit.
+    np.testing.assert_array_equal(truth, ref.true_state)
+    np.testing.assert_array_equal(commands, ref.command_m_s2)
+
+
+def test_lockstep_graph_with_the_rig_like_plant_equals_offline_runner(
+        monkeypatch: pytest.MonkeyPatch, stabilization: Scenario) -> None:
+    """config/rig_like.yaml as a second parameters file: every plant effect reaches plant_sim."""
+    files = [config_dir() / 'cip_ros.yaml', config_dir() / 'rig_like.yaml']
+    probe, _ = _run_graph(monkeypatch, [*(a for f in files for a in ('--params-file', str(f))),
+                                        '-p', 'sim.duration_s:=3.0'])
+    _, truth, commands = probe.arrays()
+    config = load_config(files[1], load_config(files[0]))
+    assert config.effects != PlantEffects()  # the file turns effects on
+    ref = run_closed_loop(config, stabilization, duration_s=3.0)
     np.testing.assert_array_equal(truth, ref.true_state)
     np.testing.assert_array_equal(commands, ref.command_m_s2)
 

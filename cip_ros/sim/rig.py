@@ -6,6 +6,11 @@ push on the pendulum up to ``safety.max_push_rad_s``; anything else is rejected 
 reason (MessageError) and changes nothing. A plant state that is not finite is a fault
 (``fault`` says why): the rig then stops and takes nothing more. The rail's end stops
 are not simulated as a collision: reaching one is counted (``end_stop_hits``).
+
+The plant effects of ``effects.*`` (docs/rig_like.md) act here as in the offline runner:
+the plant takes the tip mass, pivot friction, drive lag, lost steps and actuation delay,
+the encoders the noise and jitter. A sample's reading is drawn once, so a resent sample
+carries the same counts.
 """
 
 from __future__ import annotations
@@ -30,8 +35,9 @@ class SimulatedRig:
     def __init__(self, config: Config, scenario: Scenario) -> None:
         self.config = config
         self.plant = CartPendulumPlant(config.plant, config.stepper, config.dt_s,
-                                       scenario.initial_state)
-        self.encoders = Encoders(config.encoder)
+                                       scenario.initial_state, config.effects)
+        self.encoders = Encoders(config.encoder, config.effects, config.dt_s)
+        self._reading: tuple[int, EncoderCounts] | None = None
         stepper = config.stepper
         self.pulses = PulseGenerator(config.dt_s, stepper.microsteps_per_m,
                                      stepper.max_acceleration_m_s2,
@@ -51,8 +57,12 @@ class SimulatedRig:
         return self.plant.state
 
     def counts(self) -> EncoderCounts:
-        """The encoder reading of the current state."""
-        return self.encoders.read(self.plant.state)
+        """The encoder reading of the current sample (the same however often it is asked)."""
+        reading = self._reading
+        if reading is None or reading[0] != self.plant.sample:
+            reading = (self.plant.sample, self.encoders.read(self.plant.state))
+            self._reading = reading
+        return reading[1]
 
     def check_command(self, rate_hz: float, total_microsteps: int) -> None:
         """Raise MessageError unless the cart can follow this command in the next sample.

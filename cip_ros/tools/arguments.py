@@ -25,3 +25,19 @@ def duration(limit_s: float) -> Callable[[str], float]:
                                              f'{limit_s:g} s')
         return value
     return parse
+
+
+MAX_WORKERS = 256
+"""Most local worker processes a tool starts."""
+
+
+def workers(text: str) -> int:
+    """An argparse type: a number of local worker processes, 1 to MAX_WORKERS."""
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a whole number of processes') \
+            from err
+    if not 1 <= value <= MAX_WORKERS:
+        raise argparse.ArgumentTypeError(f'{value} processes: must be 1 to {MAX_WORKERS}')
+    return value

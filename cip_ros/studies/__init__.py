@@ -1,0 +1,5 @@
+"""Studies over many offline runs: the sweep engine, parameter grids, calibration, figures.
+
+ROS-free; the unit of work is one offline closed loop (:func:`cip_ros.core.runner.
+run_closed_loop`), run on every local core or, with a scheduler address, on a Dask cluster.
+"""

@@ -1,0 +1,259 @@
+"""The sweep engine: one offline run per spec, on every local core or on a Dask cluster.
+
+A :class:`RunSpec` is everything one run needs (base configuration, flat parameter
+overrides, scenario, initial state, sensors, duration); :func:`run_one` runs it and returns
+its indices as a flat row. :class:`Engine` maps specs to rows in order: in this process
+(one worker), on a process pool of every core, or on a Dask distributed cluster
+(``scheduler``). The runs are deterministic, so the three give the same rows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import as_completed, Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+import math
+import os
+import sys
+import time
+from typing import Any
+
+from cip_ros.core.config import ALL_SPECS, Config, from_flat, to_flat
+from cip_ros.core.errors import CipError, ConfigError
+from cip_ros.core.records import PlantState
+from cip_ros.core.runner import run_closed_loop
+from cip_ros.core.scenarios import Scenario
+
+INITIAL_NAMES = ('initial.x_m', 'initial.x_dot_m_s', 'initial.theta_rad',
+                 'initial.theta_dot_rad_s')
+"""Sweepable entries of the initial state, in PlantState order."""
+METRICS = ('iae_x', 'iae_theta', 'iac', 'iae_x_true', 'iae_theta_true', 'peak_cart_m',
+           'window_peak_cart_m', 'balanced', 'fell_at_s', 'error')
+"""The columns every row has after its parameters.
+
+iae_x, iae_theta: on the encoder readings (what a rig records; the paper's indices);
+*_true: on the true state; window_peak_cart_m: largest |x| within the spec's window (NaN
+without one); balanced: 1.0 if the run neither fell nor failed; error: '' or why it failed.
+"""
+Row = dict[str, Any]
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One offline run.
+
+    ``overrides`` maps flat parameter names (``alpha``, ``effects.drive_lag_s``,
+    ``q_diag[2]`` for one entry of an array) or ``initial.*`` names to values.
+    """
+
+    base: Config
+    scenario: Scenario
+    overrides: tuple[tuple[str, Any], ...] = ()
+    sensors: str = 'encoders'
+    duration_s: float | None = None
+    window_s: tuple[float, float] | None = None
+    labels: tuple[tuple[str, Any], ...] = field(default=())
+    """Extra columns copied into the row (e.g. which perturbation this run is)."""
+
+
+def check_name(name: str) -> None:
+    """Raise ConfigError unless ``name`` is a sweepable parameter."""
+    if name in INITIAL_NAMES:
+        return
+    flat, index = split_index(name)
+    if flat not in ALL_SPECS:
+        raise ConfigError(f'unknown parameter {name!r}; sweepable: any parameter of '
+                          f'docs/parameters.md, an entry such as q_diag[2], or '
+                          f'{", ".join(INITIAL_NAMES)}')
+    spec = ALL_SPECS[flat]
+    if index is not None and not (spec.kind == 'double_array' and spec.length is not None
+                                  and 0 <= index < spec.length):
+        raise ConfigError(f'{name!r}: {flat} has no entry {index}'
+                          + (f' (it has {spec.length})' if spec.length else ''))
+
+
+def split_index(name: str) -> tuple[str, int | None]:
+    """``q_diag[2]`` -> (``q_diag``, 2); ``alpha`` -> (``alpha``, None)."""
+    if name.endswith(']') and '[' in name:
+        flat, _, rest = name.partition('[')
+        try:
+            return flat, int(rest[:-1])
+        except ValueError as err:
+            raise ConfigError(f'{name!r}: the index must be a whole number') from err
+    return name, None
+
+
+def build_config(base: Config, overrides: Sequence[tuple[str, Any]]) -> Config:
+    """``base`` with the flat overrides applied (entries of arrays too), validated."""
+    flat: dict[str, Any] = {}
+    entries: dict[str, dict[int, Any]] = {}
+    for name, value in overrides:
+        if name in INITIAL_NAMES:
+            continue
+        key, index = split_index(name)
+        if index is None:
+            flat[key] = value
+        else:
+            entries.setdefault(key, {})[index] = value
+    for key, changes in entries.items():
+        values = list(flat.get(key, to_flat(base)[key]))
+        for index, value in changes.items():
+            values[index] = value
+        flat[key] = tuple(values)
+    return from_flat(flat, base)
+
+
+def initial_state(scenario: Scenario, overrides: Sequence[tuple[str, Any]]) -> PlantState:
+    """The scenario's initial state with the ``initial.*`` overrides."""
+    state = list(scenario.initial_state)
+    for name, value in overrides:
+        if name in INITIAL_NAMES:
+            state[INITIAL_NAMES.index(name)] = float(value)
+    return PlantState(*state)
+
+
+def run_one(spec: RunSpec) -> Row:
+    """Run one spec; its parameters, labels and the METRICS columns as a flat row."""
+    row: Row = {name: value for name, value in spec.overrides}
+    row.update(spec.labels)
+    empty: Row = {m: math.nan for m in METRICS}
+    empty.update(balanced=0.0, fell_at_s=math.nan, error='')
+    try:
+        config = build_config(spec.base, spec.overrides)
+        scenario = spec.scenario
+        start = initial_state(scenario, spec.overrides)
+        if start != scenario.initial_state:
+            scenario = Scenario(scenario.name, scenario.description, scenario.duration_s, start,
+                                scenario.disturbance)
+        run = run_closed_loop(config, scenario, sensors=spec.sensors,
+                              duration_s=spec.duration_s)
+        measured, true = run.measured_metrics(), run.metrics()
+    except CipError as err:
+        return {**row, **empty, 'error': str(err)}
+    except (ArithmeticError, ValueError) as err:  # parameters the simulation cannot take
+        return {**row, **empty, 'error': f'the simulation failed: {type(err).__name__}: {err}'}
+    window = math.nan
+    if spec.window_s is not None:
+        inside = (run.time_s >= spec.window_s[0]) & (run.time_s <= spec.window_s[1])
+        if inside.any():
+            window = float(abs(run.true_state[inside, 0]).max())
+    return {**row, 'iae_x': measured.iae_x, 'iae_theta': measured.iae_theta,
+            'iac': measured.iac, 'iae_x_true': true.iae_x, 'iae_theta_true': true.iae_theta,
+            'peak_cart_m': true.peak_cart_m, 'window_peak_cart_m': window,
+            'balanced': 1.0 if run.fell_at_s is None else 0.0,
+            'fell_at_s': math.nan if run.fell_at_s is None else run.fell_at_s, 'error': ''}
+
+
+class Engine:
+    """Maps run specs to rows, in order, locally or on a Dask cluster.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Local processes (default: every core; 1 runs in this process).
+    scheduler : str, optional
+        Address of a Dask distributed scheduler (``tcp://host:8786``); dask is imported
+        only then.
+    """
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None) -> None:
+        if workers is not None and workers < 1:
+            raise ConfigError(f'workers = {workers} must be at least 1')
+        self.scheduler = scheduler
+        self.workers = workers or os.cpu_count() or 1
+        self._pool: ProcessPoolExecutor | None = None
+        self._client: Any = None
+        if scheduler is not None:
+            self._client = _dask_client(scheduler)
+
+    def __enter__(self) -> Engine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the local pool; disconnect from the cluster."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def map(self, specs: Sequence[RunSpec], progress: Progress | None = None) -> list[Row]:
+        """The rows of ``specs``, in their order; ``progress(done, total)`` as runs finish."""
+        total = len(specs)
+        rows: list[Row | None] = [None] * total
+        for done, (index, row) in enumerate(self._completed(specs), start=1):
+            rows[index] = row
+            if progress is not None:
+                progress(done, total)
+        return [r for r in rows if r is not None]
+
+    def _completed(self, specs: Sequence[RunSpec]) -> Iterator[tuple[int, Row]]:
+        if self._client is not None:
+            yield from _dask_completed(self._client, specs)
+        elif self.workers == 1 or len(specs) == 1:
+            for index, spec in enumerate(specs):
+                yield index, run_one(spec)
+        else:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(self.workers)
+            futures: dict[Future[Row], int] = {
+                self._pool.submit(run_one, spec): i for i, spec in enumerate(specs)}
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+
+
+def _dask_client(address: str) -> Any:
+    try:
+        from distributed import Client
+    except ImportError as err:
+        raise ConfigError(f'--scheduler {address} needs the dask distributed package '
+                          f'(pip install "dask[distributed]"): {err}') from err
+    try:
+        return Client(address, timeout=10)  # type: ignore[no-untyped-call]
+    except (OSError, TimeoutError, ValueError) as err:
+        raise ConfigError(f'cannot reach the Dask scheduler at {address}: {err}') from err
+
+
+def _dask_completed(client: Any, specs: Sequence[RunSpec]) -> Iterator[tuple[int, Row]]:
+    from distributed import as_completed as dask_completed
+    futures = client.map(run_one, list(specs), pure=False)
+    index = {f.key: i for i, f in enumerate(futures)}
+    for future in dask_completed(futures):  # type: ignore[no-untyped-call]
+        yield index[future.key], future.result()
+
+
+class ProgressLine:
+    """Prints ``done/total runs, elapsed, left`` to stderr at most every ``period_s``."""
+
+    def __init__(self, what: str, period_s: float = 5.0, stream: Any = None) -> None:
+        self.what = what
+        self.period_s = period_s
+        self.stream = stream or sys.stderr
+        self.start = time.monotonic()
+        self._last = -math.inf
+
+    def __call__(self, done: int, total: int) -> None:
+        """Report progress (always at the last run)."""
+        now = time.monotonic()
+        if now - self._last < self.period_s and done < total:
+            return
+        self._last = now
+        elapsed = now - self.start
+        left = elapsed / done * (total - done) if done else math.inf
+        print(f'{self.what}: {done}/{total} runs, {elapsed:.0f} s, about {left:.0f} s left',
+              file=self.stream, flush=True)
+
+
+def rows_table(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The union of the rows' keys, parameters first, METRICS last, in first-seen order."""
+    names: list[str] = []
+    for row in rows:
+        for key in row:
+            if key not in names and key not in METRICS:
+                names.append(key)
+    return names + list(METRICS)

@@ -1,0 +1,160 @@
+"""``sweep``: the offline closed loop over a grid or a Monte Carlo sample of parameters.
+
+Examples
+--------
+    sweep --grid alpha=0.3:0.9:4 --grid k_sw=0.5,1,2 --duration 20 --out reports/sweep
+    sweep --sample effects.tip_mass_kg=uniform:0:0.3 --sample plant.inertia_kg_m2=\
+uniform:0.005:0.01 --samples 200 --controller ilqr --out reports/mismatch
+    sweep --grid alpha=0.3,0.7 --scheduler tcp://10.0.0.5:8786
+
+Writes ``sweep.csv`` (one row per run: its parameters, then the indices: IAE and IAC on the
+encoder readings, as a rig computes them, the same on the true state, the peak |x|, whether
+it balanced) and figures (heat maps over two grid axes, lines over one, the share of runs
+that balance over the first sampled parameter). Locally it uses every core; with
+``--scheduler`` the same runs go to a Dask distributed cluster, whose workers need cip_ros
+installed. Exit codes: 0 done, 2 bad arguments or configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+import csv
+import json
+import logging
+import math
+from pathlib import Path
+import sys
+import time
+from typing import Any
+
+from cip_ros.core.config import Config, load_config
+from cip_ros.core.errors import CipError, ConfigError
+from cip_ros.core.runner import SENSOR_MODES
+from cip_ros.core.scenarios import config_dir, load_scenarios
+from cip_ros.studies.engine import Engine, ProgressLine, Row, rows_table, RunSpec
+from cip_ros.studies.figures import sweep_figures
+from cip_ros.studies.grid import expand, parse_axis, parse_sampled
+from cip_ros.tools.arguments import duration, MAX_OFFLINE_DURATION_S, workers
+
+MAX_RUNS = 1_000_000
+"""Most runs one sweep takes (a typo in a count should not start years of work)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command line of ``sweep``."""
+    parser = argparse.ArgumentParser(prog='sweep', description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog='\n'.join(__doc__.splitlines()[2:]))
+    parser.add_argument('scenario', nargs='?', default='stabilization',
+                        help='scenario of scenarios.yaml (default: stabilization)')
+    parser.add_argument('--grid', action='append', default=[], metavar='NAME=VALUES',
+                        help='grid axis: v1,v2,... or start:stop:count (repeatable)')
+    parser.add_argument('--sample', action='append', default=[], metavar='NAME=DIST:A:B',
+                        help='Monte Carlo parameter: uniform, loguniform, normal or integers '
+                             '(repeatable)')
+    parser.add_argument('--samples', type=int, default=0,
+                        help='draws per grid point of the --sample parameters')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the draws (default 0)')
+    parser.add_argument('--controller', choices=('ilqr', 'smc'),
+                        help='controller_type for every run (default: the parameters file)')
+    parser.add_argument('--sensors', choices=SENSOR_MODES, default='encoders')
+    parser.add_argument('--params', action='append', default=[], metavar='FILE',
+                        help='ROS parameters file over config/cip_ros.yaml (repeatable, in '
+                             'order, like --params-file)')
+    parser.add_argument('--scenarios', help='scenarios file (default: config/scenarios.yaml)')
+    parser.add_argument('--duration', type=duration(MAX_OFFLINE_DURATION_S),
+                        help='run length (s; default: the scenario)')
+    parser.add_argument('--window', metavar='START:END',
+                        help='also report the peak |x| within this window (s)')
+    parser.add_argument('--out', default='reports/sweep', help='output folder')
+    parser.add_argument('--workers', type=workers, help='local processes (default: every core)')
+    parser.add_argument('--scheduler', metavar='ADDRESS',
+                        help='run on the Dask distributed scheduler at ADDRESS')
+    parser.add_argument('--progress', type=float, default=5.0,
+                        help='seconds between progress lines (default 5)')
+    parser.add_argument('--no-figures', action='store_true', help='write the table only')
+    return parser
+
+
+def base_config(params: Sequence[str]) -> Config:
+    """config/cip_ros.yaml with the given parameters files over it, in order."""
+    config = load_config(config_dir() / 'cip_ros.yaml')
+    for path in params:
+        config = load_config(path, config)
+    return config
+
+
+def _window(text: str | None) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    try:
+        start, end = (float(v) for v in text.split(':'))
+    except ValueError as err:
+        raise ConfigError(f'--window {text!r} must be START:END in seconds') from err
+    if not (math.isfinite(start) and math.isfinite(end) and 0.0 <= start < end):
+        raise ConfigError(f'--window {text!r}: need 0 <= START < END')
+    return start, end
+
+
+def build_specs(args: argparse.Namespace) -> tuple[list[RunSpec], Any, Any]:
+    """The runs of the command line, and its grid axes and sampled parameters."""
+    base = base_config(args.params)
+    scenarios = load_scenarios(args.scenarios)
+    if args.scenario not in scenarios:
+        raise ConfigError(f'scenario {args.scenario!r} is not defined; known: '
+                          f'{", ".join(scenarios)}')
+    axes = [parse_axis(item) for item in args.grid]
+    sampled = [parse_sampled(item) for item in args.sample]
+    points = expand(axes, sampled, args.samples, args.seed)
+    if len(points) > MAX_RUNS:
+        raise ConfigError(f'the sweep has {len(points)} runs; at most {MAX_RUNS} are taken')
+    fixed = (('controller_type', args.controller),) if args.controller else ()
+    window = _window(args.window)
+    specs = [RunSpec(base, scenarios[args.scenario], fixed + point, args.sensors,
+                     args.duration, window) for point in points]
+    return specs, axes, sampled
+
+
+def write_table(rows: Sequence[Row], path: Path) -> None:
+    """The rows as CSV, parameters first (every row has every column)."""
+    names = rows_table(rows)
+    with path.open('w', newline='') as stream:
+        writer = csv.DictWriter(stream, fieldnames=names, restval='')
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the sweep; exit 2 on a bad argument or configuration."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.ERROR, format='%(levelname)s %(name)s: %(message)s')
+    try:
+        specs, axes, sampled = build_specs(args)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        with Engine(args.workers, args.scheduler) as engine:
+            where = args.scheduler or f'{engine.workers} local process(es)'
+            print(f'sweep: {len(specs)} runs on {where}', file=sys.stderr)
+            rows = engine.map(specs, ProgressLine('sweep', args.progress))
+        wall = time.perf_counter() - start
+    except CipError as err:
+        print(f'sweep: error: {err}', file=sys.stderr)
+        return 2
+    write_table(rows, out / 'sweep.csv')
+    figures = [] if args.no_figures else sweep_figures(rows, axes, sampled, out)
+    failed = sum(1 for r in rows if r['error'])
+    fell = sum(1 for r in rows if not r['error'] and r['balanced'] == 0.0)
+    (out / 'sweep.json').write_text(json.dumps({
+        'command': ['sweep', *(argv if argv is not None else sys.argv[1:])],
+        'runs': len(rows), 'failed': failed, 'fell': fell, 'wall_time_s': wall,
+        'figures': [p.name for p in figures]}, indent=2))
+    print(f'sweep: {len(rows)} runs in {wall:.1f} s ({fell} fell, {failed} failed): '
+          f'{out / "sweep.csv"}' + ''.join(f', {p.name}' for p in figures))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -8,10 +8,11 @@ import subprocess
 import sys
 
 from graph_tools import fresh_domain_id, ros_env
+import numpy as np
 import pytest
 import reference_loop as ref
 
-from cip_ros.analysis.bagdata import load_run
+from cip_ros.analysis import load_run
 from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.sim_graph import compose, plant_finished
 from cip_ros.nodes.spin import spin_nodes
@@ -35,20 +36,46 @@ def test_recorder_gets_every_sample_of_every_loop_topic(
     assert run.metadata['controller_type'] == 'smc'
     for topic in LOOP_TOPICS:
         series = run.series(topic)
-        assert series.count == 2001, topic.name
         assert series.stamp_ns is not None
-        assert list(series.stamp_ns[:3]) == [0, 1_000_000, 2_000_000]
+        # Every sample, in order; a sample the plant resent (a reply later than
+        # sim.resend_timeout_s on a loaded machine) is recorded as often as it was sent.
+        assert list(np.unique(series.stamp_ns)) == [k * 1_000_000 for k in range(2001)], \
+            topic.name
+        assert series.count - 2001 == np.count_nonzero(np.diff(series.stamp_ns) == 0)
 
 
-def test_experiment_command_writes_the_report(tmp_path: Path) -> None:
-    out = tmp_path / 'report'
-    result = subprocess.run(
+def _experiment(out: Path, jobs: int) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
         [str(Path(sys.executable).parent / 'experiment'), 'table2', '--duration', '2',
-         '--out', str(out), '--progress', '1'], env=ros_env(fresh_domain_id()),
-        capture_output=True, text=True, timeout=300)
+         '--out', str(out), '--progress', '1', '--workers', str(jobs), '--rig-like'],
+        env=ros_env(fresh_domain_id()), capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope='module')
+def parallel_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """Table II over 2 s with its rig-like runs, two at once: the report folder and output."""
+    out = tmp_path_factory.mktemp('parallel') / 'report'
+    result = _experiment(out, jobs=2)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert '[2/2] smc_alpha0.7' in result.stdout
-    assert 'simulated' in result.stdout  # progress lines
+    return out, result.stdout
+
+
+def _results_without_paths(out: Path) -> str:
+    results = json.loads((out / 'results.json').read_text())
+    for run in results.values():
+        run['graph'].pop('path')
+    return json.dumps(results, sort_keys=True)
+
+
+def test_experiment_command_writes_the_report(parallel_report: tuple[Path, str]) -> None:
+    out, stdout = parallel_report
+    assert '4 runs, 2 at a time' in stdout
+    # Every line of a run says which run it is, however the runs interleave.
+    for tag in ('[1/4] ilqr', '[2/4] ilqr_rig_like', '[3/4] smc_alpha0.7',
+                '[4/4] smc_alpha0.7_rig_like'):
+        assert f'{tag}: ilqr' in stdout or f'{tag}: smc' in stdout
+        assert f'{tag}: done in' in stdout
+        assert f'  {tag}:' in stdout and 's simulated' in stdout  # progress lines
     report = (out / 'report.md').read_text()
     assert 'Table II' in report and '| ilqr |' in report and '| smc_alpha0.7 |' in report
     assert '1.6714' in report and '0.6233' in report  # the paper's values beside
@@ -67,6 +94,31 @@ def test_experiment_command_writes_the_report(tmp_path: Path) -> None:
         assert (out / 'figures' / 'table2' / f'{name}.png').stat().st_size > 10_000
     for label in ('ilqr', 'smc_alpha0.7'):
         assert (out / 'bags' / label / 'metadata.yaml').is_file()
+    # The rig-like column: its own runs, with the effects on, measured from the encoder
+    # reading; IAE_x and IAE_theta against a trapezoid over joint_states computed here.
+    assert '| IAE_x (m s) graph | rig-like | ideal | paper |' in report
+    for label in ('ilqr_rig_like', 'smc_alpha0.7_rig_like'):
+        graph = results[label]['graph']
+        assert graph['state_source'] == '/cip/joint_states'
+        assert graph['metadata']['plant'] == 'rig_like'
+        run = load_run(out / 'bags' / label)
+        series = run.series('joint_states')
+        t = run.time_s('joint_states')
+        for name, joint in (('iae_x', 'cart'), ('iae_theta', 'pendulum')):
+            want = ref.trapezoid(np.abs(series.column('position', joint)), t)
+            assert graph['metrics'][name] == pytest.approx(want, rel=1e-9), (label, name)
+        assert graph['metrics']['iac'] != results[label.removesuffix('_rig_like')]['graph'][
+            'metrics']['iac']
+
+
+def test_runs_in_parallel_give_the_results_of_runs_one_after_the_other(
+        parallel_report: tuple[Path, str], tmp_path: Path) -> None:
+    out = tmp_path / 'report'
+    result = _experiment(out, jobs=1)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert 'at a time' not in result.stdout
+    # Every index, count and statistic of both runs, to the last digit.
+    assert _results_without_paths(out) == _results_without_paths(parallel_report[0])
 
 
 def test_experiment_rejects_a_bad_parameter_file(tmp_path: Path) -> None:

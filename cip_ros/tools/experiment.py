@@ -9,15 +9,24 @@ report.md (tables beside the paper's), figures, the bags, results.json and .csv.
     experiment table3            # alpha = 0.3 / 0.5 / 0.7 / 0.9 (Table III)
     experiment disturbance       # matched step and sine disturbances (Figs. 6-8)
     experiment all --mode realtime --out reports/rt
+    experiment table3 --rig-like # a rig-like column beside (config/rig_like.yaml)
+
+Independent runs go in parallel, one per CPU core (``--workers``), each in its own process
+and ROS domain (ROS_DOMAIN_ID and the ones after it); a lock-step run's results do not
+depend on it. Every output line of a run starts with ``[k/n] label``.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+import dataclasses
 from dataclasses import dataclass
 import json
 import math
+import multiprocessing
+import os
 from pathlib import Path
 import shutil
 import sys
@@ -28,8 +37,7 @@ from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
 from rclpy.node import Node
 
-from cip_ros.analysis.bagdata import load_run, RunData
-from cip_ros.analysis.report import analyze_run, plot_runs, RunAnalysis, to_csv
+from cip_ros.analysis import analyze_run, load_run, plot_runs, RunAnalysis, RunData, to_csv
 from cip_ros.core.config import load_config
 from cip_ros.core.errors import CipError
 from cip_ros.core.paper import paper_row
@@ -39,7 +47,13 @@ from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
 from cip_ros.nodes.spin import spin_nodes
-from cip_ros.tools.arguments import duration, MAX_GRAPH_DURATION_S
+from cip_ros.tools.arguments import duration, MAX_GRAPH_DURATION_S, workers
+from cip_ros.topics import JOINT_POSITIONS
+
+RIG_LIKE_FILE = config_dir() / 'rig_like.yaml'
+"""The plant effects calibrate fitted to the paper's tables (docs/rig_like.md)."""
+MAX_DOMAIN_ID = 101
+"""The largest ROS_DOMAIN_ID ROS 2 recommends on Linux (docs.ros.org, domain IDs)."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +64,12 @@ class RunSpec:
     controller_type: str
     alpha: float
     scenario: str
+    plant: str = 'model'
+    """``model`` (the plant is the controller's model) or ``rig_like`` (RIG_LIKE_FILE)."""
+
+    def rig_like(self) -> RunSpec:
+        """The same run on the rig-like plant."""
+        return dataclasses.replace(self, label=f'{self.label}_rig_like', plant='rig_like')
 
 
 EXPERIMENTS: dict[str, tuple[RunSpec, ...]] = {
@@ -64,7 +84,7 @@ ORDER = ('table2', 'table3', 'disturbance')
 
 
 class _Progress(Node):
-    """Prints the plant's progress every few seconds of wall time."""
+    """Prints the plant's progress every few seconds of wall time, one labelled line each."""
 
     def __init__(self, plant: Callable[[], PlantSim | None], label: str,
                  period_s: float) -> None:
@@ -85,12 +105,82 @@ class _Progress(Node):
               f'{done / wall if wall > 0 else 0.0:.1f}x real time', flush=True)
 
 
+@dataclass(frozen=True)
+class RunJob:
+    """Everything one run needs, picklable for a worker process."""
+
+    spec: RunSpec
+    bag: Path
+    params_file: Path
+    mode: str
+    duration_s: float | None
+    storage: str
+    progress_s: float
+    tag: str
+    """Prefix of the run's output lines: ``[k/n] label``."""
+    domain_id: int | None = None
+    """ROS_DOMAIN_ID of the run's graph; None: this process's."""
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a run found: its wall time, the analysis of its bag, the ideal-sensor indices."""
+
+    wall_s: float
+    analysis: RunAnalysis
+    ideal: dict[str, float]
+
+
+def run_job(job: RunJob) -> RunResult:
+    """Run, record and analyse one run (in this process or a worker)."""
+    if job.domain_id is not None:
+        os.environ['ROS_DOMAIN_ID'] = str(job.domain_id)
+    spec = job.spec
+    print(f'{job.tag}: {spec.controller_type}, alpha {spec.alpha}, {spec.scenario}, '
+          f'{spec.plant} plant, {job.mode}', flush=True)
+    wall = run_graph(spec, job.bag, job.params_file, job.mode, job.duration_s, job.storage,
+                     job.progress_s, job.tag)
+    # The rig-like runs are measured as the rig measures: from the encoder reading.
+    analysis = analyze_run(load_run(job.bag),
+                           state=JOINT_POSITIONS.name if spec.plant == 'rig_like' else None)
+    ideal = _ideal(spec, job.params_file, job.duration_s) if spec.plant == 'model' else {}
+    m = analysis.metrics
+    print(f'{job.tag}: done in {wall:.1f} s: IAE_x {m.iae_x:.4f} m s, IAE_theta '
+          f'{m.iae_theta:.4f} rad s, IAC {m.iac:.4f} m/s', flush=True)
+    return RunResult(wall, analysis, ideal)
+
+
+def run_jobs(jobs: Sequence[RunJob], workers: int) -> list[RunResult]:
+    """The runs, ``workers`` at a time, each in its own process and ROS domain.
+
+    A lock-step run is deterministic, so its results do not depend on what runs beside it.
+    With one worker the runs go one after the other in this process.
+    """
+    if workers <= 1 or len(jobs) <= 1:
+        return [run_job(job) for job in jobs]
+    base = int(os.environ.get('ROS_DOMAIN_ID', '0') or 0)
+    placed = [dataclasses.replace(job, domain_id=(base + k) % (MAX_DOMAIN_ID + 1))
+              for k, job in enumerate(jobs)]
+    # spawn: a fresh interpreter per worker, never a fork of a process with DDS threads.
+    context = multiprocessing.get_context('spawn')
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        return list(pool.map(run_job, placed))
+
+
+def default_workers() -> int:
+    """One run per CPU core this process may use."""
+    return max(1, len(os.sched_getaffinity(0)))
+
+
 def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
-              duration_s: float | None, storage: str, progress_s: float) -> float:
+              duration_s: float | None, storage: str, progress_s: float,
+              tag: str | None = None) -> float:
     """One recorded run of the composed graph; returns its wall time (s)."""
+    files = [params_file, *([RIG_LIKE_FILE] if spec.plant == 'rig_like' else [])]
     metadata = {'label': spec.label, 'controller_type': spec.controller_type,
                 'alpha': spec.alpha, 'scenario': spec.scenario, 'mode': mode,
-                'sensors': 'encoders', 'sample_rate_hz': load_config(params_file).sample_rate_hz}
+                'plant': spec.plant, 'sensors': 'encoders',
+                'sample_rate_hz': load_config(params_file).sample_rate_hz}
     extra: dict[str, Any] = {'recorder.storage': storage,
                              'recorder.metadata_json': json.dumps(metadata)}
     if duration_s is not None:
@@ -104,9 +194,11 @@ def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
         node = created[0] if created else None
         return node if isinstance(node, PlantSim) else None
 
-    factories = compose(graph, [lambda: _Progress(plant, spec.label, progress_s)], created)
+    label = tag or spec.label
+    factories = compose(graph, [lambda: _Progress(plant, label, progress_s)], created)
     start = time.monotonic()
-    code = spin_nodes(factories, ['experiment', '--ros-args', '--params-file', str(params_file)],
+    code = spin_nodes(factories, ['experiment', '--ros-args',
+                                  *(a for f in files for a in ('--params-file', str(f)))],
                       until=plant_finished)
     if code != 0:
         raise CipError(f'run {spec.label} failed (exit code {code})')
@@ -134,21 +226,33 @@ def _ideal(spec: RunSpec, params_file: Path, duration_s: float | None) -> dict[s
 
 def index_table(specs: Sequence[RunSpec], analyses: dict[str, RunAnalysis],
                 ideal: dict[str, dict[str, float]]) -> str:
-    """Graph (quantised encoders + estimator), offline ideal-sensor, and paper values."""
-    head = ('| run | IAE_x (m s) graph | ideal | paper | IAE_theta (rad s) graph | ideal | paper '
-            '| IAC (m/s) graph | ideal | paper | peak abs(x) (m) graph | paper '
-            '| settling x (s) graph |')
-    lines = [head, '|---|' + '---:|' * 12]
+    """Graph (quantised encoders + estimator), offline ideal-sensor, and paper values.
+
+    With rig-like runs among the analyses, each index gets their column too.
+    """
+    rig = {spec.label: analyses.get(spec.rig_like().label) for spec in specs}
+    with_rig = any(a is not None for a in rig.values())
+    sources = ('graph', *(('rig-like',) if with_rig else ()), 'ideal', 'paper')
+    head = '| run | ' + ' | '.join(
+        f'{name} {source}' if k == 0 else source
+        for name in ('IAE_x (m s)', 'IAE_theta (rad s)', 'IAC (m/s)')
+        for k, source in enumerate(sources)) + \
+        ' | peak abs(x) (m) graph | paper | settling x (s) graph |'
+    lines = [head, '|---|' + '---:|' * (3 * len(sources) + 3)]
     for spec in specs:
         m = analyses[spec.label].metrics
         i = ideal[spec.label]
         p = _paper(spec)
-        lines.append(
-            f'| {spec.label} | {_cell(m.iae_x)} | {_cell(i["iae_x"])} | {_cell(p.get("iae_x"))} '
-            f'| {_cell(m.iae_theta)} | {_cell(i["iae_theta"])} | {_cell(p.get("iae_theta"))} '
-            f'| {_cell(m.iac)} | {_cell(i["iac"])} | {_cell(p.get("iac"))} '
-            f'| {_cell(m.peak_cart_m, 3)} | {_cell(p.get("peak_cart_m"), 2)} '
-            f'| {_cell(m.settling_time_x_s, 2)} |')
+        r = rig[spec.label]
+        cells = []
+        for key in ('iae_x', 'iae_theta', 'iac'):
+            cells.append(_cell(getattr(m, key)))
+            if with_rig:
+                cells.append(_cell(getattr(r.metrics, key)) if r is not None else '-')
+            cells += [_cell(i[key]), _cell(p.get(key))]
+        cells += [_cell(m.peak_cart_m, 3), _cell(p.get('peak_cart_m'), 2),
+                  _cell(m.settling_time_x_s, 2)]
+        lines.append(f'| {spec.label} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
 
@@ -158,18 +262,24 @@ def disturbance_table(specs: Sequence[RunSpec], runs: dict[str, RunData]) -> str
                ('sine, 70-90 s', 70.0, 90.0), ('after, 90-100 s', 90.0, 100.0))
     head = '| run | ' + ' | '.join(f'{w[0]}: peak abs(x) (m) / IAE_x (m s)' for w in windows)
     lines = [head + ' |', '|---|' + '---:|' * len(windows)]
-    for spec in specs:
+    for spec in _with_rig_like(specs, runs):
         run = runs[spec.label]
         end = float(run.time_s('ground_truth/state')[-1])
+        state = JOINT_POSITIONS.name if spec.plant == 'rig_like' else None
         cells = []
         for _, lo, hi in windows:
             if end < hi - 1e-6:
                 cells.append('-')
                 continue
-            m = analyze_run(run, window=(lo, hi)).metrics
+            m = analyze_run(run, window=(lo, hi), state=state).metrics
             cells.append(f'{m.peak_cart_m:.3f} / {m.iae_x:.4f}')
         lines.append(f'| {spec.label} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
+
+
+def _with_rig_like(specs: Sequence[RunSpec], done: Mapping[str, object]) -> list[RunSpec]:
+    """``specs``, each followed by its rig-like run when that was made."""
+    return [s for spec in specs for s in (spec, spec.rig_like()) if s.label in done]
 
 
 def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[RunSpec, ...]],
@@ -185,6 +295,11 @@ def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[R
              'quantised encoders (80000 counts/m, 1024 counts/rev) and the Kalman '
              'estimator. "ideal" is the offline runner with the true state fed back (no '
              'quantisation, no estimator). "paper" is the paper\'s rig.', '']
+    if any(label.endswith('_rig_like') for label in analyses):
+        lines += ['"rig-like" is the same graph with the plant effects of '
+                  f"`{RIG_LIKE_FILE.name}` (fitted by `calibrate` to the paper's tables, "
+                  'docs/rig_like.md), measured as the rig measures: from the encoder reading '
+                  '(`joint_states`), not the true state.', '']
     titles = {'table2': 'Table II: ILQR vs integral SMC, stabilisation (Figs. 3-5)',
               'table3': 'Table III: influence of alpha (integral SMC, stabilisation)',
               'disturbance': 'Disturbance rejection (Figs. 6-8)'}
@@ -241,6 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help='shorten (or lengthen) every run (s)')
     parser.add_argument('--progress', type=float, default=5.0,
                         help='seconds between progress lines')
+    parser.add_argument('--rig-like', action='store_true',
+                        help=f'also run every experiment on the rig-like plant (config/'
+                             f'{RIG_LIKE_FILE.name} over the parameters file): one more column')
+    parser.add_argument('--workers', type=workers,
+                        help='runs at once, each in its own process and ROS domain (default: '
+                             'one per CPU core; 1: one after the other in this process)')
     return parser
 
 
@@ -261,20 +382,22 @@ def main(argv: list[str] | None = None) -> int:
         walls: dict[str, float] = {}
         specs = {n: EXPERIMENTS[n] for n in names}
         unique = list({s.label: s for n in names for s in specs[n]}.values())
-        for k, spec in enumerate(unique, 1):
-            print(f'[{k}/{len(unique)}] {spec.label}: {spec.controller_type}, alpha '
-                  f'{spec.alpha}, {spec.scenario}, {args.mode}', flush=True)
-            bag = out / 'bags' / spec.label
-            walls[spec.label] = run_graph(spec, bag, params_file, args.mode, args.duration,
-                                          args.storage, args.progress)
-            runs[spec.label] = load_run(bag)
-            analyses[spec.label] = analyze_run(runs[spec.label])
-            ideal[spec.label] = _ideal(spec, params_file, args.duration)
-            m = analyses[spec.label].metrics
-            print(f'  done in {walls[spec.label]:.1f} s: IAE_x {m.iae_x:.4f} m s, IAE_theta '
-                  f'{m.iae_theta:.4f} rad s, IAC {m.iac:.4f} m/s', flush=True)
+        if args.rig_like:
+            unique = [s for spec in unique for s in (spec, spec.rig_like())]
+        jobs = [RunJob(spec, out / 'bags' / spec.label, params_file, args.mode, args.duration,
+                       args.storage, args.progress, f'[{k}/{len(unique)}] {spec.label}')
+                for k, spec in enumerate(unique, 1)]
+        count = min(args.workers or default_workers(), len(jobs))
+        if count > 1:
+            print(f'{len(jobs)} runs, {count} at a time', flush=True)
+        for spec, result in zip(unique, run_jobs(jobs, count), strict=True):
+            walls[spec.label] = result.wall_s
+            analyses[spec.label] = result.analysis
+            ideal[spec.label] = result.ideal
+            runs[spec.label] = load_run(out / 'bags' / spec.label)
         for name in names:
-            plot_runs([runs[s.label] for s in specs[name]], out / 'figures' / name)
+            plot_runs([runs[s.label] for s in _with_rig_like(specs[name], runs)],
+                      out / 'figures' / name)
         to_csv(list(analyses.values()), out / 'results.csv')
         (out / 'results.json').write_text(json.dumps(
             {label: {'graph': a.as_dict(), 'ideal': ideal[label]}

@@ -7,15 +7,23 @@ model with scipy's ``expm`` and ``solve_discrete_are``, not with python-control;
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 import reference_loop as ref
 
-from cip_ros.core.config import EncoderConfig, EstimatorConfig, PhysicalParameters
-from cip_ros.core.estimation import design_kalman, DifferenceEstimator, KalmanEstimator
-from cip_ros.core.records import JointPositions
+from cip_ros.core.config import Config, EncoderConfig, EstimatorConfig, PhysicalParameters
+from cip_ros.core.estimation import (
+    design_kalman,
+    DifferenceEstimator,
+    KalmanEstimator,
+    make_estimator,
+)
+from cip_ros.core.records import EncoderCounts, JointPositions
+from cip_ros.core.safety import ArmingLimits, ArmingSupervisor
+from cip_ros.core.sensors import Encoders
 
 CASES = [
     # (physical parameters, estimator tuning, encoders, dt)
@@ -107,3 +115,29 @@ def test_difference_estimator_passes_positions_and_integrates_a_step_to_its_heig
     assert [s.cart_position_m for s in out[8:12]] == [0.0, 0.0, height, height]
     # The velocity estimate of a position step integrates to the step (unit DC gain).
     assert sum(s.cart_velocity_m_s for s in out) * dt == pytest.approx(height, rel=1e-9)
+
+
+@pytest.mark.parametrize('kind', ['kalman', 'difference'])
+def test_a_hanging_pendulum_across_the_wrap_reads_hanging_not_upright(kind: str) -> None:
+    """Counts flickering across +-pi: the estimate stays at +-pi, slow, and arming refuses.
+
+    Taken as they come, +pi and -pi in turn would average to an upright, still 0 rad.
+    """
+    config = Config()
+    tuning = dataclasses.replace(config.estimator, estimator_type=kind)
+    estimator = make_estimator(config.model, tuning, config.encoder, config.dt_s)
+    encoders = Encoders(config.encoder)
+    half = int(config.encoder.pendulum_counts_per_rev // 2)
+    state = None
+    for k in range(2000):
+        counts = EncoderCounts(0, half + 1 if k % 2 else half - 1)  # across +-pi in turn
+        positions = encoders.to_positions(counts)
+        assert abs(abs(positions.pendulum_angle_rad) - math.pi) < 0.01
+        state = estimator.update(positions, 0.0)
+    assert state is not None
+    assert abs(abs(state.pendulum_angle_rad) - math.pi) < 0.01
+    assert abs(state.pendulum_rate_rad_s) < 2.0  # a 2-count flicker at 1 kHz, filtered
+    supervisor = ArmingSupervisor(ArmingLimits.from_config(config.safety,
+                                                           config.stepper.max_acceleration_m_s2))
+    ok, message = supervisor.arm(state, 0.0)
+    assert not ok and 'not upright' in message, message

@@ -23,7 +23,7 @@ from cip_ros.core.safety import (
     StopRamp,
     Watchdog,
 )
-from cip_ros.core.stepper import StepperDriver
+from cip_ros.core.stepper import CartDrive, StepperDriver
 
 SOFT_LIMIT_M = SafetyConfig().soft_limit_m
 END_STOP_M = SafetyConfig().end_stop_m
@@ -87,6 +87,27 @@ def test_full_speed_run_at_the_rail_stops_inside_the_soft_limit() -> None:
     assert SOFT_LIMIT_M - 0.003 < x <= SOFT_LIMIT_M
     assert braked_at[1] == pytest.approx(SOFT_LIMIT_M - braking_distance_m(1.0, 20.0),
                                          abs=0.003)
+
+
+def test_lost_steps_seen_by_the_encoder_move_the_rail_limit_with_the_cart() -> None:
+    """The cart lost steps and stands 40 mm further out than the issued microsteps say.
+
+    Judged by the steps, the drive would carry it 40 mm past the soft limit; once the
+    encoder reading is taken (track), it stops inside.
+    """
+    lost_m = 0.04
+    drive = CartDrive(STEPPER, DT, RailGuard(SOFT_LIMIT_M, STEPPER.max_acceleration_m_s2, DT),
+                      lambda t: 0.0)
+    drive.reference(0.0)
+    true_x = lost_m  # the cart: the issued microsteps plus what it lost
+    assert drive.track(0.005, tolerance_m=0.01) is None  # within the tolerance: kept
+    assert drive.track(true_x, tolerance_m=0.01) == pytest.approx(lost_m)
+    assert drive.rereferences == 1
+    for k in range(3000):
+        out, _, _ = drive.follow(50.0, k * DT)  # always asks for more
+        true_x = lost_m + out.total_microsteps / STEPPER.microsteps_per_m
+        assert true_x <= SOFT_LIMIT_M + 1e-9
+    assert drive.driver.velocity_m_s == 0.0 and true_x > SOFT_LIMIT_M - 0.003
 
 
 @pytest.mark.parametrize('seed', range(5))

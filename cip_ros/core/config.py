@@ -212,11 +212,16 @@ class SafetyConfig:
                                 'the stepper brakes so the cart stops inside it, the '
                                 'controller trips when its stopping point leaves it',
                                 low=0.0, high=100.0, low_open=True,
-                                nodes=('controller', 'stepper_driver', 'rig_bridge'))
+                                nodes=('controller', 'stepper_driver'))
+    rereference_m: float = param(0.01, 'm', "The stepper driver judges the rail limits by the "
+                                 'microsteps it issued, referenced to the cart encoder; when '
+                                 'the encoder differs by more than this (lost steps), it takes '
+                                 "the encoder's position again (looked at every 10 samples)",
+                                 low=0.0, high=1.0, low_open=True, nodes=('stepper_driver',))
     end_stop_m: float = param(0.5, 'm', '|x| of the rail end stops (assumed): the soft limit '
                               'must lie inside; plant_sim reports reaching one as an error',
                               low=0.0, high=100.0, low_open=True,
-                              nodes=('controller', 'stepper_driver', 'plant_sim', 'rig_bridge'))
+                              nodes=('controller', 'stepper_driver', 'plant_sim'))
     command_timeout_s: float = param(0.02, 's', 'Real time: the stepper driver ramps the cart '
                                      'to a stop at the acceleration limit when no valid '
                                      'command has come for this long', low=0.001, high=1.0,
@@ -227,12 +232,12 @@ class SafetyConfig:
     max_future_s: float = param(0.005, 's', "Stamps further ahead than this of the receiver's "
                                 'clock (real time) or of the newest sample it knows '
                                 '(lock-step) are rejected', low=0.0, high=1.0, nodes=LOOP)
-    pulse_timeout_s: float = param(0.05, 's', 'The pulse generator (plant_sim in real time, '
-                                   'the device on a rig) ramps the step rate to 0 at '
-                                   'stepper.max_acceleration_m_s2 once no stepper command has '
-                                   'come for this long, counted in samples (0 = keep the last '
-                                   'rate, as a bare pulse generator does)', low=0.0, high=10.0,
-                                   nodes=DEVICES)
+    pulse_timeout_s: float = param(0.05, 's', "plant_sim's pulse generator (real time) ramps "
+                                   'the step rate to 0 at stepper.max_acceleration_m_s2 once no '
+                                   'stepper command has come for this long, counted in samples '
+                                   '(0 = keep the last rate, as a bare pulse generator does; on a '
+                                   'rig the device does this after rig.command_timeout_s)',
+                                   low=0.0, high=10.0, nodes=('plant_sim',))
     stall_timeout_s: float = param(5.0, 's', 'plant_sim lock-step: end the run with an error '
                                    'when the loop has given no command for this long (0 = wait '
                                    'forever)', low=0.0, high=3600.0, nodes=('plant_sim',))
@@ -275,6 +280,9 @@ class RecorderConfig:
     metadata_json: str = param('{}', '', 'Run description stored in the bag (JSON object: '
                                'controller_type, alpha, scenario, mode, ...)')
     record_diagnostics: bool = param(True, '', 'Also record /diagnostics')
+    record_ground_truth: bool = param(True, '', 'Also record ground_truth/state (plant_sim '
+                                      'publishes it; a rig has none, and the recorder would '
+                                      'wait recorder.match_timeout_s for it)')
     match_timeout_s: float = param(10.0, 's', 'How long to wait for every recorded topic to '
                                    'have a publisher before recording encoder/counts anyway',
                                    low=0.0, high=3600.0)

@@ -83,6 +83,21 @@ def design_kalman(model: PhysicalParameters, tuning: EstimatorConfig,
     return KalmanDesign(a_d, b_d, c, np.asarray(gain), m, p)
 
 
+def _angle_difference(a: float, b: float) -> float:
+    """The difference a - b the shorter way round, in [-pi, pi] (the angle wraps at +-pi).
+
+    A hanging pendulum whose count flickers across the wrap reads +pi and -pi in turn;
+    taken as they come, the filter would average them to an upright 0 rad.
+    """
+    d = a - b
+    return d if -math.pi <= d < math.pi else math.remainder(d, 2.0 * math.pi)
+
+
+def _wrapped(theta: float) -> float:
+    """An angle in [-pi, pi], as the encoder driver reports it."""
+    return theta if -math.pi <= theta < math.pi else math.remainder(theta, 2.0 * math.pi)
+
+
 def _check(measured: JointPositions, acceleration_m_s2: float) -> None:
     if not math.isfinite(measured[0] + measured[1] + acceleration_m_s2):
         raise MessageError(f'estimator input {tuple(measured)}, {acceleration_m_s2!r} '
@@ -120,9 +135,9 @@ class KalmanEstimator:
         p2 = a2[0] * x0 + a2[1] * x1 + a2[2] * x2 + a2[3] * x3 + b[2] * u
         p3 = a3[0] * x0 + a3[1] * x1 + a3[2] * x2 + a3[3] * x3 + b[3] * u
         e0 = measured[0] - p0
-        e1 = measured[1] - p2
+        e1 = _angle_difference(measured[1], p2)
         new = (p0 + m[0][0] * e0 + m[0][1] * e1, p1 + m[1][0] * e0 + m[1][1] * e1,
-               p2 + m[2][0] * e0 + m[2][1] * e1, p3 + m[3][0] * e0 + m[3][1] * e1)
+               _wrapped(p2 + m[2][0] * e0 + m[2][1] * e1), p3 + m[3][0] * e0 + m[3][1] * e1)
         self._x = new
         return PlantState(*new)
 
@@ -152,7 +167,8 @@ class DifferenceEstimator:
             new = (measured[0],
                    beta * last[1] + (1.0 - beta) * (measured[0] - last[0]) * inv_dt,
                    measured[1],
-                   beta * last[3] + (1.0 - beta) * (measured[1] - last[2]) * inv_dt)
+                   beta * last[3]
+                   + (1.0 - beta) * _angle_difference(measured[1], last[2]) * inv_dt)
         self._last = new
         return PlantState(*new)
 

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 import math
-from typing import NamedTuple
+from typing import NamedTuple, TYPE_CHECKING
 
-import control
 import numpy as np
 from numpy.typing import NDArray
 
 from cip_ros.core.config import PhysicalParameters
+
+if TYPE_CHECKING:
+    import control
 
 STATE_NAMES = ('cart_position_m', 'cart_velocity_m_s', 'pendulum_angle_rad',
                'pendulum_rate_rad_s')
@@ -75,6 +77,8 @@ def pendulum_acceleration(theta: float, rate: float, u: float,
 
 def nonlinear_system(params: PhysicalParameters) -> control.NonlinearIOSystem:
     """The model as a python-control nonlinear I/O system (full state output)."""
+    import control  # here, not at the top: it takes seconds, and the plant needs none of it
+
     coeffs = PendulumCoefficients.from_physical(params)
 
     def updfcn(t: float, x: NDArray[np.float64], u: NDArray[np.float64],

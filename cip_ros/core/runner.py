@@ -284,9 +284,13 @@ def _fused_loop(stages: LoopStages, n: int) -> tuple[array.array[float], float |
                 p2 = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * applied
                 p3 = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * applied
                 r0, r1 = seen_x - p0, seen_th - p2
+                if not -pi <= r1 < pi:  # the shorter way round, as KalmanEstimator
+                    r1 = remainder(r1, two_pi)
                 x0 = e0 = p0 + m00 * r0 + m01 * r1
                 x1 = e1 = p1 + m10 * r0 + m11 * r1
                 x2 = e2 = p2 + m20 * r0 + m21 * r1
+                if not -pi <= x2 < pi:
+                    x2 = e2 = remainder(x2, two_pi)
                 x3 = e3 = p3 + m30 * r0 + m31 * r1
         if not isfinite(e0 + e1 + e2 + e3):
             raise _not_finite('state estimate', (e0, e1, e2, e3))

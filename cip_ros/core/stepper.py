@@ -95,7 +95,8 @@ class CartDrive:
     rate and acceleration limits (:class:`StepperDriver`); a command that would carry the
     cart past the rail's soft limit is refused and the cart braked instead
     (:class:`cip_ros.core.safety.RailGuard`). The position it judges by is the driver's own
-    (issued microsteps), referenced once to the cart encoder.
+    (issued microsteps), referenced to the cart encoder at the first sample and again
+    whenever the encoder says the cart is elsewhere (:meth:`track`: lost steps).
     """
 
     def __init__(self, config: StepperConfig, dt_s: float, rail: RailGuard,
@@ -106,6 +107,7 @@ class CartDrive:
         self._m_per_microstep = 1.0 / config.microsteps_per_m
         self._offset_m = 0.0
         self.referenced = False
+        self.rereferences = 0
         self.braked_samples = 0
         self.limited_samples = 0
 
@@ -119,6 +121,18 @@ class CartDrive:
         self._offset_m = encoder_position_m - self.driver.total_microsteps * \
             self._m_per_microstep
         self.referenced = True
+
+    def track(self, encoder_position_m: float, tolerance_m: float) -> float | None:
+        """Reference again when the encoder differs by more than ``tolerance_m``.
+
+        Returns the difference (encoder - issued, m) when it did, else None.
+        """
+        error = encoder_position_m - self.position_m
+        if abs(error) <= tolerance_m:
+            return None
+        self.reference(encoder_position_m)
+        self.rereferences += 1
+        return error
 
     def follow(self, acceleration_m_s2: float, t_s: float) -> tuple[StepperCommand, float, bool]:
         """One sample of a command at sample time ``t_s``: (pulses, d_m, braked at the rail)."""

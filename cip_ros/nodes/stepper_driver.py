@@ -55,6 +55,8 @@ WATCH_PERIOD_S = 0.005
 """How often the watchdog looks for missing commands (s); the ramp runs at the sample rate."""
 COMMANDER_CHECK_PERIOD_S = 0.1
 """How often the publishers of ``command`` are counted (s)."""
+TRACK_EVERY = 10
+"""Every how many encoder samples the cart position is compared with the issued steps."""
 SAMPLE_MEMORY_S = 0.5
 """How far back the encoder samples a command may answer are remembered (s)."""
 
@@ -65,6 +67,7 @@ class Setup(NamedTuple):
     rail: RailGuard
     command_timeout_s: float
     max_age_ns: int
+    rereference_m: float
 
 
 class StepperDriverNode(CipNode):
@@ -85,6 +88,8 @@ class StepperDriverNode(CipNode):
         self.watchdog = CommandWatchdog(config.safety.command_timeout_s, config.dt_s,
                                         max(WATCH_PERIOD_S, config.dt_s))
         self._first_stamp_ns: int | None = None
+        self._samples_seen = 0
+        self._rereference_m = 0.0
         self._last_stamp_ns = -1
         self._last_msgs: Messages | None = None
         self._command_in = conv.AccelIn('command')
@@ -122,17 +127,22 @@ class StepperDriverNode(CipNode):
         rail = RailGuard(config.safety.soft_limit_m, config.stepper.max_acceleration_m_s2,
                          config.dt_s)
         return Setup(rail, config.safety.command_timeout_s,
-                     int(round(config.safety.max_input_age_s * 1e9)))
+                     int(round(config.safety.max_input_age_s * 1e9)),
+                     config.safety.rereference_m)
 
     def _apply(self, config: Config, setup: Setup) -> None:
         self.drive.rail = setup.rail
         self._max_age_ns = setup.max_age_ns
+        self._rereference_m = setup.rereference_m
         self.watchdog.retime(setup.command_timeout_s)
 
     # Inputs --------------------------------------------------------------------------
     def _on_sample(self, data: bytes) -> None:
+        self._samples_seen += 1
+        drive = self.drive
         try:
-            if self.drive.referenced:
+            # The stamp of every sample; the position only every TRACK_EVERY samples.
+            if drive.referenced and self._samples_seen % TRACK_EVERY:
                 self.gate.sample(conv.stamp_of_cdr(data))
                 return
             stamp_ns, positions = self._positions_in.read(data)
@@ -140,9 +150,17 @@ class StepperDriverNode(CipNode):
             self.log.reject('joint positions', err)
             return
         self.gate.sample(stamp_ns)
-        self.drive.reference(positions.cart_position_m)
-        self.get_logger().info(f'cart position referenced to the encoder: x = '
-                               f'{positions.cart_position_m:.4f} m')
+        x = positions.cart_position_m
+        if not drive.referenced:
+            drive.reference(x)
+            self.get_logger().info(f'cart position referenced to the encoder: x = {x:.4f} m')
+            return
+        error = drive.track(x, self._rereference_m)
+        if error is not None:
+            self.log.warning('rereference', lambda: (
+                f'cart encoder at x = {x:.4f} m, {error * 1e3:+.1f} mm from the issued '
+                f'microsteps (> safety.rereference_m = {self._rereference_m:g} m: lost '
+                f'steps?); the rail limits now judge by the encoder'))
 
     def _on_armed(self, msg: Bool) -> None:
         if self.gate.armed(conv.msg_to_armed(msg)) and self.fault is None:
@@ -277,7 +295,7 @@ class StepperDriverNode(CipNode):
             ('watchdog', watchdog), ('watchdog_stops', self.watchdog.stops),
             ('command_age_ms', age), ('command_gap_max_ms', gap_ms),
             ('position_m', drive.position_m), ('velocity_m_s', self.driver.velocity_m_s),
-            ('position_referenced', drive.referenced),
+            ('position_referenced', drive.referenced), ('rereferences', drive.rereferences),
             ('controller_armed', gate.controller_armed), ('commanders', gate.commanders),
             ('refused_commands', gate.refused), ('rail_brake_samples', drive.braked_samples),
             ('limited_samples', drive.limited_samples), ('dropped_samples', 0)]

@@ -17,9 +17,13 @@ EXECUTABLES = {
     'simulate': 'cip_ros.tools.simulate:main',
     'experiment': 'cip_ros.tools.experiment:main',
     'analyze': 'cip_ros.tools.analyze:main',
+    'sweep': 'cip_ros.tools.sweep:main',
+    'calibrate': 'cip_ros.tools.calibrate:main',
     'repair': 'cip_ros.bags.repair:main',
     'reference': 'cip_ros.tools.reference:main',
     'virtual_rig': 'cip_ros.device.virtual_rig:main',
+    'rig_bridge': 'cip_ros.nodes.rig_bridge:main',
+    'rig_graph': 'cip_ros.nodes.rig_graph:main',
 }
 
 setup(

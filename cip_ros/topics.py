@@ -108,6 +108,21 @@ ARM = Service('controller/arm', TRIGGER, 'controller (~/arm)',
               'slow cart inside the rail, fresh state estimate), otherwise says why not')
 DISARM = Service('controller/disarm', TRIGGER, 'controller (~/disarm)',
                  'disarm the controller: it stops commanding and the stepper ramps to a stop')
+ZERO_CART = Service('encoder_driver/zero_cart', TRIGGER, 'encoder_driver (~/zero_cart)',
+                   'the cart stands at home now: encoder.cart_zero_counts becomes its count '
+                   '(refused before 0.5 s of samples or while the cart moves)')
+ZERO_PENDULUM_HANGING = Service(
+    'encoder_driver/zero_pendulum_hanging', TRIGGER, 'encoder_driver (~/zero_pendulum_hanging)',
+    'the pendulum hangs at rest now: encoder.pendulum_upright_counts becomes its count plus '
+    'half a revolution (refused while it swings)')
+BRIDGE_LIFECYCLE = Service(
+    'rig_bridge/change_state', 'lifecycle_msgs/srv/ChangeState', 'rig_bridge (~/change_state)',
+    'configure (open the port, identify and configure the device), activate (arm), '
+    'deactivate (disarm), cleanup (close the port), shutdown; with ~/get_state, '
+    '~/get_available_states, ~/get_available_transitions and ~/get_transition_graph as every '
+    'lifecycle node has them (docs/rig.md)')
+SERVICES = (ARM, DISARM, ZERO_CART, ZERO_PENDULUM_HANGING, BRIDGE_LIFECYCLE)
+"""The graph's own services, besides the parameter services every node has."""
 
 
 def resolve(topic: Topic | Service, namespace: str = NAMESPACE) -> str:

@@ -13,7 +13,7 @@
     # driver injects its matched disturbance d_m(t)
     scenario: stabilization
     # Scenarios file ("" = the packaged config/scenarios.yaml)
-    scenario_file: ""
+    scenario_file: ''
     # Period of the /diagnostics status [s]
     diagnostics_period_s: 1.0
     # ilqr: integral LQR, eq. (21); smc: integral sliding mode, eq. (17)
@@ -56,7 +56,8 @@
       damping_n_m_s: 0.001
     effects:
       # Point mass at the pendulum tip (the paper's nuts), at 2 L from the pivot: it moves the
-      # centre of mass and adds to the mass and the inertia [kg]
+      # centre of mass and adds to the mass and the inertia (config/nuts_on_tip.yaml holds the
+      # fitted value) [kg]
       tip_mass_kg: 0.0
       # Coulomb friction torque of the pivot (on top of the viscous plant.damping_n_m_s); it also
       # holds the pendulum at rest while gravity and the cart pull less [N m]
@@ -132,6 +133,10 @@
       # Cart rail soft limit |x|, inside the end stops: the stepper brakes so the cart stops inside
       # it, the controller trips when its stopping point leaves it [m]
       soft_limit_m: 0.45
+      # The stepper driver judges the rail limits by the microsteps it issued, referenced to the
+      # cart encoder; when the encoder differs by more than this (lost steps), it takes the
+      # encoder's position again (looked at every 10 samples) [m]
+      rereference_m: 0.01
       # |x| of the rail end stops (assumed): the soft limit must lie inside; plant_sim reports
       # reaching one as an error [m]
       end_stop_m: 0.5
@@ -144,9 +149,10 @@
       # Stamps further ahead than this of the receiver's clock (real time) or of the newest sample
       # it knows (lock-step) are rejected [s]
       max_future_s: 0.005
-      # The pulse generator (plant_sim in real time, the device on a rig) ramps the step rate to 0
-      # at stepper.max_acceleration_m_s2 once no stepper command has come for this long, counted in
-      # samples (0 = keep the last rate, as a bare pulse generator does) [s]
+      # plant_sim's pulse generator (real time) ramps the step rate to 0 at
+      # stepper.max_acceleration_m_s2 once no stepper command has come for this long, counted in
+      # samples (0 = keep the last rate, as a bare pulse generator does; on a rig the device does
+      # this after rig.command_timeout_s) [s]
       pulse_timeout_s: 0.05
       # plant_sim lock-step: end the run with an error when the loop has given no command for this
       # long (0 = wait forever) [s]
@@ -169,16 +175,22 @@
       hold_until_reply: true
     recorder:
       # Bag folder to create ("" = bags/cip_<date>_<time>); it must not exist
-      bag_path: ""
+      bag_path: ''
       # rosbag2 storage plugin
       storage: mcap
+      # Chunk compression of an MCAP bag (zstd: about a quarter of the size, docs/benchmarks.md);
+      # sqlite3 takes none
+      compression: none
       # Close an MCAP chunk / commit a transaction this often; bounds the loss after a SIGKILL [s]
       flush_period_s: 0.25
       # Run description stored in the bag (JSON object: controller_type, alpha, scenario, mode,
       # ...)
-      metadata_json: {}
+      metadata_json: '{}'
       # Also record /diagnostics
       record_diagnostics: true
+      # Also record ground_truth/state (plant_sim publishes it; a rig has none, and the recorder
+      # would wait recorder.match_timeout_s for it)
+      record_ground_truth: true
       # How long to wait for every recorded topic to have a publisher before recording
       # encoder/counts anyway [s]
       match_timeout_s: 10.0
@@ -203,3 +215,16 @@
       lost_after_s: 0.1
       # How long the bridge waits for the reply to a request (IDENTIFY, CONFIG, ARM, DISARM) [s]
       reply_timeout_s: 0.5
+      # What the device does when the cart reaches an end stop (sent in CONFIG): stop: rate 0 and
+      # outputs off at once; ramp: the stop ramp, for rails with braking room beyond the switches
+      end_stop_mode: stop
+      # Arm the device again on the first stepper command after it disarmed itself on its command
+      # timeout, if that command starts from rest (false: only an activate arms it)
+      rearm: true
+      # Cart travel (by the steps issued) over which the bridge compares the motion of the
+      # calibrated cart position with the steps: an opposite sign (encoder.cart_sign or the driver
+      # direction wrong) or a ratio outside 1/2 to 2 disarms the device [m]
+      direction_check_m: 0.005
+      # How frames reach the executor from the serial reader thread: task: an executor task per
+      # burst of frames; timer: a queue drained at the sample rate
+      handoff: task

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 import pytest
+import yaml
 
 from cip_ros.core.config import Config, from_flat, load_config, parameter_specs, to_flat
 from cip_ros.core.errors import ConfigError
@@ -33,6 +34,29 @@ def test_shipped_yaml_equals_defaults() -> None:
     for key, value in default.items():
         assert flat[key] == pytest.approx(value, rel=1e-8) if not isinstance(value, str) \
             else flat[key] == value
+
+
+def test_shipped_yaml_holds_each_value_as_its_type() -> None:
+    """Read as rcl reads it (plain YAML): every parameter a scalar or list of its type.
+
+    A string YAML reads as something else ('{}' is a mapping) would turn into nested
+    parameters and shift the keys after it.
+    """
+    document = yaml.safe_load((config_dir() / 'cip_ros.yaml').read_text())
+    flat: dict[str, object] = {}
+
+    def walk(prefix: str, node: dict[str, object]) -> None:
+        for key, value in node.items():
+            if isinstance(value, dict):
+                walk(f'{prefix}{key}.', value)
+            else:
+                flat[f'{prefix}{key}'] = value
+    walk('', document['/**']['ros__parameters'])
+    default = to_flat(Config())
+    assert flat.keys() == default.keys()
+    for key, value in default.items():
+        kind = float if isinstance(value, float) else type(value)
+        assert isinstance(flat[key], list if kind is tuple else kind), (key, flat[key])
 
 
 def test_scenarios_file() -> None:

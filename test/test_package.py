@@ -84,8 +84,8 @@ FILE_KEYS = {
 KEY_USERS_BY_IMPORT = {'lifecycle_msgs': ('lifecycle_msgs', 'rclpy.lifecycle')}
 """Keys that an import of any of these (dotted) modules uses."""
 
-AWAITING_USER = {'lifecycle_msgs': 'the rig_bridge lifecycle node'}
-"""Exec dependencies declared for a node that is not in the tree yet."""
+AWAITING_USER: dict[str, str] = {}
+"""Exec dependencies declared for a node that is not in the tree yet (key: what for)."""
 
 TEST_KEYS = {
     'python3-pytest': ('pytest.ini', '[pytest]'),

@@ -19,6 +19,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 import logging
+import os
 import threading
 import time
 from typing import Any, NamedTuple
@@ -78,6 +79,8 @@ class LinkCounters(NamedTuple):
     bytes_tx: int
     write_errors: int
     callback_errors: int
+    tx_dropped: int
+    """Frames not written (whole or in part) because the transmit buffer was full."""
 
     @property
     def bad_frames(self) -> int:
@@ -122,7 +125,9 @@ class SerialLink:
     read_timeout_s : float
         Longest blocking read; bounds how late ``stale`` is noticed and ``close`` waits.
     write_timeout_s : float
-        A write that cannot complete within this raises :class:`LinkError`.
+        For a port object without a file descriptor (an ``open_serial`` of a test): a write
+        that cannot complete within this raises :class:`LinkError`. A real port is written
+        without waiting; a frame that does not fit is dropped and counted.
     open_serial : callable, optional
         ``(port, baudrate, timeout_s, write_timeout_s) -> serial.Serial``-like object.
     """
@@ -167,6 +172,7 @@ class SerialLink:
         self._crc = self._framing = self._version_err = self._unknown = 0
         self._length = self._field = self._queue_dropped = 0
         self._frames_tx = self._bytes_tx = self._write_errors = self._callback_errors = 0
+        self._tx_dropped = 0
         self._buffer = FrameBuffer()
         self._sequence = SequenceTracker()
         self._error_times: deque[int] = deque()
@@ -268,14 +274,41 @@ class SerialLink:
         port = self._serial
         if port is None:
             raise LinkError(f'serial port {self.port} is not open')
+        fd = getattr(port, 'fd', None)
         try:
             now = self.clock_ns()
-            port.write(data)
+            if isinstance(fd, int):
+                self._write_fd(fd, data)
+            else:
+                port.write(data)
+                self._bytes_tx += len(data)
         except (serial.SerialException, serial.SerialTimeoutException, OSError) as err:
             self._write_errors += 1
             raise LinkError(f'write to {self.port} failed: {err}') from err
-        self._bytes_tx += len(data)
         return now
+
+    def _write_fd(self, fd: int, data: bytes) -> None:
+        """Write to the port's non-blocking descriptor; a frame that does not fit is dropped.
+
+        Not pyserial's ``write``: with a write timeout it raises for a frame it wrote whole
+        when the process was descheduled meanwhile
+        (https://github.com/pyserial/pyserial/issues/281), and a loop must never wait on
+        a write (docs/device_protocol.md, 1): a full transmit buffer means the frame is
+        dropped (``tx_dropped``), as the device drops its own.
+        """
+        try:
+            written = os.write(fd, data)
+        except BlockingIOError:
+            self._tx_dropped += 1
+            return
+        if written < len(data):  # the rest once more, then give up on it
+            try:
+                written += os.write(fd, data[written:])
+            except BlockingIOError:
+                pass
+            if written < len(data):
+                self._tx_dropped += 1
+        self._bytes_tx += written
 
     # -- reading -------------------------------------------------------------------
 
@@ -396,4 +429,4 @@ class SerialLink:
             self._version_err, self._unknown, self._length, self._field,
             self._buffer.overlong, self._buffer.stale_partials, seq.gaps, seq.lost,
             seq.duplicates, seq.reordered, self._queue_dropped, self._frames_tx,
-            self._bytes_tx, self._write_errors, self._callback_errors)
+            self._bytes_tx, self._write_errors, self._callback_errors, self._tx_dropped)

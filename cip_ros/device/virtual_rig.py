@@ -16,11 +16,22 @@ version of its frames can be set wrong on purpose. The loop sleeps to absolute
 deadlines of ``time.monotonic_ns`` and counts its late ticks. SIGINT and SIGTERM end
 it cleanly (exit code 0); a bad option exits with code 2.
 
+A hand sets the initial conditions, as on the paper's rig: ``--hold`` keeps the
+pendulum still at its initial state until the host's first COMMAND is applied (a host
+that takes seconds to start finds it where the scenario puts it); ``--hang`` lets it
+hang at rest until SIGUSR1, when the hand lifts it to the initial state and holds it
+there the same way (the calibration of an encoder zeroed hanging, docs/rig.md); a
+SIGUSR1 while the pendulum balances tilts it back to its initial angle, a disturbance.
+``--trace`` writes what the device did at every tick, with the true state, to a CSV
+file that a test reads to check stops and excursions on the device's own clock.
+
 Examples
 --------
     virtual_rig                                   # prints /dev/pts/N
     virtual_rig --link /tmp/cip_rig --scenario stabilization
     virtual_rig --corrupt 1e-3 --drop 0.01 --seed 7 --stall 2.0,30
+    virtual_rig --hold --trace /tmp/rig_trace.csv
+    virtual_rig --hang --pendulum-zeroed-hanging      # kill -USR1 <pid> lifts it
 """
 
 from __future__ import annotations
@@ -39,6 +50,7 @@ import sys
 import time
 import tty
 from types import FrameType
+from typing import TextIO
 
 from cip_ros.core.config import Config, load_config
 from cip_ros.core.errors import CipError
@@ -84,6 +96,7 @@ from cip_ros.device.protocol import (
     wrap_i32,
     wrap_u32,
 )
+from cip_ros.device.trace import HEADER as TRACE_HEADER
 
 FIRMWARE_ID = 'cip-virtual-rig'
 FIRMWARE_VERSION = (0 << 16) | (1 << 8) | 0
@@ -102,6 +115,11 @@ TX_BUFFER_BYTES = 1024
 """Outgoing bytes held while the host does not read (about 20 STATEs, like a small
 USB FIFO); further frames are dropped whole, so a host that opens late gets little
 stale data."""
+
+STATES_REMEMBERED = 512
+"""STATEs whose ``t_us`` the trace can name for a COMMAND's ``state_seq``."""
+TRACE_FLUSH_TICKS = 20
+"""The trace file is flushed this often (ticks), so a reader follows it live."""
 
 _STEP_UNITS = 1_000_000  # accumulator units per step: rate (mstep/s) x 1 ms = 1e-6 step
 
@@ -145,8 +163,17 @@ class DeviceCore:
                  start_us: int = 0, cart_count_offset: int = 0,
                  pendulum_count_offset: int = 0, end_stop_m: float | None = None,
                  version: int = PROTOCOL_VERSION) -> None:
+        self.config = config
         self.plant = CartPendulumPlant(config.plant, config.stepper, TICK_US * 1e-6,
                                        initial._replace(cart_velocity_m_s=0.0))
+        self.held = False
+        """The hand holds the pendulum (``hold``): the plant stands still."""
+        self.latched = self.plant.state
+        """The true state latched at the last tick."""
+        self.last_status = 0
+        self.command_state_t_us = 0
+        """``t_us`` of the STATE the applied COMMAND answers (its ``state_seq``), 0 if unknown."""
+        self._state_times: dict[int, int] = {}  # seq of a recent STATE -> its t_us
         self.encoders = Encoders(config.encoder)
         self.reported = reported
         self.version = version
@@ -293,7 +320,13 @@ class DeviceCore:
     # -- the tick ------------------------------------------------------------------
 
     def tick(self) -> list[bytes]:
-        """Run the tick at ``t_us``; return the frames to send (replies, then STATE)."""
+        """Run the tick at ``t_us``; return the frames to send (replies, then STATE).
+
+        The steps of the specification's tick ("The tick"), in order: latch (1), the
+        received frames (2), the driver fault, the command in force or its timeout and
+        the end stops (3-5), the rate to the next tick (6), the frames (7), the step
+        generator (8).
+        """
         t_k = self.t_us
         state = self.plant.state
         cart, pendulum = self.encoders.read(state)
@@ -301,30 +334,55 @@ class DeviceCore:
         neg = x <= -self.end_stop_m
         pos = x >= self.end_stop_m
         steps_at_k = self.steps_total
-        status = 0
         out: list[bytes] = []
+        command, command_rx, status = self._take_frames(out)
+        status |= self._safety(command, command_rx, t_k, neg, pos)
+        status |= self._next_rate(neg, pos)
+        status |= self._conditions(neg, pos)
+        self.latched = state
+        self.last_status = status
+        self._state_times[self.tx_seq] = t_k
+        self._state_times.pop(wrap_u32(self.tx_seq - STATES_REMEMBERED), None)
+        out.append(self._send(State(
+            0, t_k, wrap_i32(cart + self.cart_count_offset),
+            wrap_i32(pendulum + self.pendulum_count_offset), wrap_i32(steps_at_k), self.rate,
+            self.command_seq, self.command_rx_us, self.mode, status, self.faults,
+            self.rx_errors, self.commands_dropped)))
+        self._step(status)
+        self.tick_index += 1
+        self.t_us = wrap_u32(t_k + TICK_US)
+        return out
 
-        # Received frames, in arrival order; the newest valid COMMAND wins.
+    def _drop_command(self) -> None:
+        self.commands_dropped = (self.commands_dropped + 1) & 0xFFFF
+
+    def _take_frames(self, out: list[bytes]) -> tuple[Command | None, int, int]:
+        """Step 2: the received frames in arrival order; the newest valid COMMAND wins."""
         command: Command | None = None
         command_rx = 0
+        status = 0
         while self._rx:
             rx_us, frame = self._rx.popleft()
             got = self._handle(frame, rx_us, out)
             if got is None:
                 continue
             if self.mode != DeviceMode.ARMED or diff_u32(got.seq, self.reference_seq) <= 0:
-                self.commands_dropped = (self.commands_dropped + 1) & 0xFFFF
+                self._drop_command()
                 continue
             if diff_u32(got.expires_us, rx_us) <= 0:
-                self.commands_dropped = (self.commands_dropped + 1) & 0xFFFF
+                self._drop_command()
                 status |= Status.COMMAND_STALE
                 continue
             if command is not None:
-                self.commands_dropped = (self.commands_dropped + 1) & 0xFFFF
+                self._drop_command()
             command, command_rx = got, rx_us
             self.reference_seq = got.seq
+        return command, command_rx, status
 
-        # Safety: driver fault, command in force or its timeout, end stops.
+    def _safety(self, command: Command | None, command_rx: int, t_k: int, neg: bool,
+                pos: bool) -> int:
+        """Steps 3-5: driver fault, the command in force or its timeout, end stops."""
+        status = 0
         if self.driver_fault_input:
             status |= Status.DRIVER_FAULT
             if self.mode != DeviceMode.FAULT:
@@ -334,12 +392,13 @@ class DeviceCore:
         elif self.mode == DeviceMode.FAULT:
             self.mode = DeviceMode.DISARMED
         if command is not None and self.mode != DeviceMode.ARMED:
-            self.commands_dropped = (self.commands_dropped + 1) & 0xFFFF
+            self._drop_command()
             command = None
         if self.mode == DeviceMode.ARMED:
             if command is not None:
                 self.command_seq = command.seq
                 self.command_rx_us = command_rx
+                self.command_state_t_us = self._state_times.get(command.state_seq, 0)
                 self.target = command.rate_millisteps_s
                 expires = command.expires_us
                 latest = wrap_u32(command_rx + self.command_timeout_us)
@@ -356,8 +415,11 @@ class DeviceCore:
                 self.mode = DeviceMode.DISARMED
             else:
                 self.mode = DeviceMode.RAMPING
+        return status
 
-        # The rate from this tick to the next.
+    def _next_rate(self, neg: bool, pos: bool) -> int:
+        """Step 6: the rate from this tick to the next, within the limits or on the ramp."""
+        status = 0
         if self.mode == DeviceMode.ARMED:
             target = self.target
             if target > self.max_rate:
@@ -386,6 +448,11 @@ class DeviceCore:
                 self.rate -= self.decel if self.rate > 0 else -self.decel
         else:
             self.rate = 0
+        return status
+
+    def _conditions(self, neg: bool, pos: bool) -> int:
+        """The status bits that describe the device rather than this tick's command."""
+        status = 0
         if self.mode in (DeviceMode.ARMED, DeviceMode.RAMPING):
             status |= Status.OUTPUTS_ENABLED
         if self.configured:
@@ -396,20 +463,50 @@ class DeviceCore:
             status |= Status.END_STOP_POS
         if self.late:
             status |= Status.LATE_TICK
+        return status
 
-        out.append(self._send(State(
-            0, t_k, wrap_i32(cart + self.cart_count_offset),
-            wrap_i32(pendulum + self.pendulum_count_offset), wrap_i32(steps_at_k), self.rate,
-            self.command_seq, self.command_rx_us, self.mode, status, self.faults,
-            self.rx_errors, self.commands_dropped)))
+    def _step(self, status: int) -> None:
+        """Step 8: the steps over the coming tick, and the rig moved by them.
 
-        # Steps over the coming tick, and the rig moved by them.
+        A held pendulum (the hand of ``hold``) stays where it is, and with it the cart,
+        until a COMMAND is applied or the rate leaves 0.
+        """
         self.step_accumulator += self.rate
         self.steps_total = (self.step_accumulator + _STEP_UNITS // 2) // _STEP_UNITS
-        self.plant.advance(self.rate / 1000.0, self.steps_total)
-        self.tick_index += 1
-        self.t_us = wrap_u32(t_k + TICK_US)
-        return out
+        if self.held and (status & Status.COMMAND_APPLIED or self.rate):
+            self.held = False
+        if not self.held:
+            self.plant.advance(self.rate / 1000.0, self.steps_total)
+
+    # -- the hand ------------------------------------------------------------------
+
+    def hold(self, pendulum: PlantState | None = None) -> None:
+        """The hand holds the pendulum still until the next applied COMMAND lets it go.
+
+        With ``pendulum``, the hand first sets the pendulum to that angle (its
+        ``pendulum_angle_rad``; the other fields are ignored), at rest, with the cart
+        where it is: a pendulum lifted from hanging to its start angle by hand.
+        """
+        if pendulum is not None:
+            x = self.plant.state.cart_position_m
+            home = x - self.steps_total * self.plant.m_per_microstep
+            plant = CartPendulumPlant(self.config.plant, self.config.stepper, TICK_US * 1e-6,
+                                      PlantState(home, self.rate / 1000.0 *
+                                                 self.plant.m_per_microstep,
+                                                 pendulum.pendulum_angle_rad, 0.0))
+            plant.total_microsteps = self.steps_total
+            plant.sample = self.plant.sample
+            self.plant = plant
+        self.held = True
+
+    def trace_row(self) -> str:
+        """One line of the trace (``cip_ros.device.trace``) for the last tick."""
+        s = self.latched
+        return (f'{self.tick_index - 1},{wrap_u32(self.t_us - TICK_US)},'
+                f'{s.cart_position_m:.7f},{s.cart_velocity_m_s:.6f},'
+                f'{s.pendulum_angle_rad:.6f},{s.pendulum_rate_rad_s:.6f},{self.rate},'
+                f'{self.steps_total},{int(self.mode)},{self.last_status},{self.faults},'
+                f'{self.command_seq},{self.command_rx_us},{self.command_state_t_us}\n')
 
 
 # -- fault injection and the pty loop -------------------------------------------------
@@ -468,8 +565,14 @@ class Faults:
 class VirtualRig:
     """The pty and the 1 kHz loop around a :class:`DeviceCore`."""
 
-    def __init__(self, core: DeviceCore, faults: Faults, seed: int | None = None) -> None:
+    def __init__(self, core: DeviceCore, faults: Faults, seed: int | None = None, *,
+                 trace: TextIO | None = None, lift_to: PlantState | None = None) -> None:
         self.core = core
+        self.trace = trace
+        """One CSV line per tick goes here (``TRACE_HEADER``)."""
+        self.lift_to = lift_to
+        """Where ``lift_requested`` puts the pendulum (the hand lifts it from hanging)."""
+        self.lift_requested = False
         self.faults = faults
         self.rng = random.Random(seed)
         self.corrupt_tx = ByteCorrupter(faults.corrupt_tx, self.rng)
@@ -578,9 +681,16 @@ class VirtualRig:
                 self.late_ticks += core.late
                 core.driver_fault_input = (0.0 <= f.driver_fault_at_s <= elapsed_s and not
                                            0.0 <= f.driver_fault_clear_at_s <= elapsed_s)
+                if self.lift_requested:
+                    self.lift_requested = False
+                    core.hold(self.lift_to)
                 for frame in core.tick():
                     self._queue_tx(frame, now, elapsed_s)
                 self._flush(now)
+                if self.trace is not None:
+                    self.trace.write(core.trace_row())
+                    if core.tick_index % TRACE_FLUSH_TICKS == 0:
+                        self.trace.flush()
                 continue
             wake = deadline
             if self._delayed:
@@ -635,6 +745,31 @@ def _state(text: str) -> PlantState:
     return PlantState(*values)
 
 
+def _fault_options(p: argparse.ArgumentParser) -> None:
+    """The options that inject faults."""
+    p.add_argument('--seed', type=int, help='seed of the injected faults')
+    p.add_argument('--drop', type=_probability, default=0.0,
+                   help='probability that a frame it sends is dropped')
+    p.add_argument('--drop-rx', type=_probability, default=0.0,
+                   help='probability that a frame it receives is dropped')
+    p.add_argument('--corrupt', type=_probability, default=0.0,
+                   help='probability that a byte it sends is corrupted')
+    p.add_argument('--corrupt-rx', type=_probability, default=0.0,
+                   help='probability that a byte it receives is corrupted')
+    p.add_argument('--delay-ms', type=_non_negative, default=0.0,
+                   help='hold every frame it sends for this long (ms)')
+    p.add_argument('--stall', type=_stall, metavar='AT_S,FOR_MS',
+                   help='send nothing for FOR_MS ms from AT_S s on (its loop keeps running)')
+    p.add_argument('--disconnect-after', type=_non_negative, metavar='S',
+                   help='close the pty and exit after S seconds')
+    p.add_argument('--driver-fault-at', type=_non_negative, metavar='S',
+                   help='the driver reports a fault from S seconds on (0: from the start)')
+    p.add_argument('--driver-fault-clear-at', type=_non_negative, metavar='S',
+                   help='the driver fault clears at S seconds')
+    p.add_argument('--clock-drift-ppm', type=float, default=0.0,
+                   help='the device crystal runs this much fast (ppm)')
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``virtual_rig``."""
     p = argparse.ArgumentParser(prog='virtual_rig', description=__doc__.splitlines()[0])
@@ -663,27 +798,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--protocol-version', type=int, default=PROTOCOL_VERSION,
                    help=f'version byte of its frames; frames of another are NAKed '
                    f'(default {PROTOCOL_VERSION})')
-    p.add_argument('--seed', type=int, help='seed of the injected faults')
-    p.add_argument('--drop', type=_probability, default=0.0,
-                   help='probability that a frame it sends is dropped')
-    p.add_argument('--drop-rx', type=_probability, default=0.0,
-                   help='probability that a frame it receives is dropped')
-    p.add_argument('--corrupt', type=_probability, default=0.0,
-                   help='probability that a byte it sends is corrupted')
-    p.add_argument('--corrupt-rx', type=_probability, default=0.0,
-                   help='probability that a byte it receives is corrupted')
-    p.add_argument('--delay-ms', type=_non_negative, default=0.0,
-                   help='hold every frame it sends for this long (ms)')
-    p.add_argument('--stall', type=_stall, metavar='AT_S,FOR_MS',
-                   help='send nothing for FOR_MS ms from AT_S s on (its loop keeps running)')
-    p.add_argument('--disconnect-after', type=_non_negative, metavar='S',
-                   help='close the pty and exit after S seconds')
-    p.add_argument('--driver-fault-at', type=_non_negative, metavar='S',
-                   help='the driver reports a fault from S seconds on (0: from the start)')
-    p.add_argument('--driver-fault-clear-at', type=_non_negative, metavar='S',
-                   help='the driver fault clears at S seconds')
-    p.add_argument('--clock-drift-ppm', type=float, default=0.0,
-                   help='the device crystal runs this much fast (ppm)')
+    _fault_options(p)
+    p.add_argument('--hold', action='store_true',
+                   help='a hand holds the pendulum still at its initial state until the first '
+                   'COMMAND after an ARM is applied (the cart at rest meanwhile)')
+    p.add_argument('--hang', action='store_true',
+                   help='the pendulum hangs at rest until SIGUSR1 (which, in any case, sets it '
+                   'to its initial angle by hand and holds it there until the next COMMAND '
+                   'is applied)')
+    p.add_argument('--pendulum-zeroed-hanging', action='store_true',
+                   help='the pendulum encoder was zeroed while the pendulum hung: it reads 0 '
+                   'hanging, half a revolution upright (added to --pendulum-count-offset)')
+    p.add_argument('--trace', metavar='PATH',
+                   help='write one CSV line per tick: the true state, rate, mode, faults')
     p.add_argument('--stats', action='store_true', help='print counters to stderr at exit')
     return p
 
@@ -695,44 +822,65 @@ def _resolution(name: str, value: float) -> int:
     return int(rounded)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the virtual device until SIGINT/SIGTERM or the disconnect time."""
-    args = build_parser().parse_args(argv)
-    try:
-        config = load_config(args.config or config_dir() / 'cip_ros.yaml')
-        initial = args.initial if args.initial is not None else \
-            get_scenario(args.scenario).initial_state
-        def reported_or(value: int | None, name: str, simulated: float) -> int:
-            return _resolution(name, simulated) if value is None else value
+def _reported(args: argparse.Namespace, config: Config) -> Reported:
+    """The resolutions IDENTITY reports: the simulated ones unless an option says else."""
+    def reported_or(value: int | None, name: str, simulated: float) -> int:
+        return _resolution(name, simulated) if value is None else value
 
-        reported = Reported(
-            reported_or(args.report_cart_counts_per_m, 'encoder.cart_counts_per_m',
-                        config.encoder.cart_counts_per_m),
-            reported_or(args.report_pendulum_counts_per_rev, 'encoder.pendulum_counts_per_rev',
-                        config.encoder.pendulum_counts_per_rev),
-            reported_or(args.report_steps_per_m, 'stepper.microsteps_per_m',
-                        config.stepper.microsteps_per_m))
-        for name, value in (('--report-cart-counts-per-m', reported.cart_counts_per_m),
-                            ('--report-pendulum-counts-per-rev',
-                             reported.pendulum_counts_per_rev),
-                            ('--report-steps-per-m', reported.steps_per_m)):
-            if not 0 < value <= 0xFFFF_FFFF:
-                raise CipError(f'{name} = {value} must be within [1, 4294967295]')
-        if not (math.isfinite(args.clock_drift_ppm) and abs(args.clock_drift_ppm) <= 1e4):
-            raise CipError(f'--clock-drift-ppm = {args.clock_drift_ppm} must be finite and '
-                           f'within +-10000')
-        if not 0 <= args.protocol_version <= 255:
-            raise CipError(f'--protocol-version = {args.protocol_version} must be within '
-                           f'[0, 255]')
-        core = DeviceCore(config, initial, reported, start_us=args.start_time_us,
-                          cart_count_offset=args.cart_count_offset,
-                          pendulum_count_offset=args.pendulum_count_offset,
-                          end_stop_m=args.end_stop_m, version=args.protocol_version)
-    except CipError as err:
-        print(f'virtual_rig: error: {err}', file=sys.stderr)
-        return 2
+    reported = Reported(
+        reported_or(args.report_cart_counts_per_m, 'encoder.cart_counts_per_m',
+                    config.encoder.cart_counts_per_m),
+        reported_or(args.report_pendulum_counts_per_rev, 'encoder.pendulum_counts_per_rev',
+                    config.encoder.pendulum_counts_per_rev),
+        reported_or(args.report_steps_per_m, 'stepper.microsteps_per_m',
+                    config.stepper.microsteps_per_m))
+    for name, value in (('--report-cart-counts-per-m', reported.cart_counts_per_m),
+                        ('--report-pendulum-counts-per-rev', reported.pendulum_counts_per_rev),
+                        ('--report-steps-per-m', reported.steps_per_m)):
+        if not 0 < value <= 0xFFFF_FFFF:
+            raise CipError(f'{name} = {value} must be within [1, 4294967295]')
+    return reported
+
+
+def build_core(args: argparse.Namespace) -> tuple[DeviceCore, PlantState]:
+    """The device of the parsed options, and where a lift puts the pendulum.
+
+    Raises
+    ------
+    CipError
+        An option or the configuration file is invalid (the message names it).
+    """
+    config = load_config(args.config or config_dir() / 'cip_ros.yaml')
+    initial = args.initial if args.initial is not None else \
+        get_scenario(args.scenario).initial_state
+    reported = _reported(args, config)
+    if not (math.isfinite(args.clock_drift_ppm) and abs(args.clock_drift_ppm) <= 1e4):
+        raise CipError(f'--clock-drift-ppm = {args.clock_drift_ppm} must be finite and '
+                       f'within +-10000')
+    if not 0 <= args.protocol_version <= 255:
+        raise CipError(f'--protocol-version = {args.protocol_version} must be within '
+                       f'[0, 255]')
+    if args.hold and args.hang:
+        raise CipError('--hold and --hang exclude each other (--hang holds the pendulum '
+                       'once it is lifted)')
+    offset = args.pendulum_count_offset
+    if args.pendulum_zeroed_hanging:
+        # Hanging is half a revolution from upright: an encoder zeroed there reads 0.
+        offset -= round(config.encoder.pendulum_counts_per_rev / 2.0)
+    start = initial._replace(pendulum_angle_rad=math.pi, pendulum_rate_rad_s=0.0) \
+        if args.hang else initial
+    core = DeviceCore(config, start, reported, start_us=args.start_time_us,
+                      cart_count_offset=args.cart_count_offset,
+                      pendulum_count_offset=offset, end_stop_m=args.end_stop_m,
+                      version=args.protocol_version)
+    if args.hold:
+        core.hold()
+    return core, initial
+
+
+def _faults(args: argparse.Namespace) -> Faults:
     stall_at, stall_ms = args.stall if args.stall else (-1.0, 0.0)
-    faults = Faults(
+    return Faults(
         drop_tx=args.drop, drop_rx=args.drop_rx, corrupt_tx=args.corrupt,
         corrupt_rx=args.corrupt_rx, delay_ms=args.delay_ms, stall_at_s=stall_at,
         stall_ms=stall_ms,
@@ -741,8 +889,51 @@ def main(argv: list[str] | None = None) -> int:
         driver_fault_clear_at_s=-1.0 if args.driver_fault_clear_at is None
         else args.driver_fault_clear_at,
         clock_drift_ppm=args.clock_drift_ppm)
-    rig = VirtualRig(core, faults, args.seed)
+
+
+def _serve(rig: VirtualRig, link: Path | None) -> None:
+    """Print the path, run until stopped; SIGUSR1 lifts a hanging pendulum."""
+    def stop(signum: int, frame: FrameType | None) -> None:
+        rig.stop_requested = True
+
+    def lift(signum: int, frame: FrameType | None) -> None:
+        rig.lift_requested = rig.lift_to is not None
+
+    handlers = {signal.SIGINT: stop, signal.SIGTERM: stop, signal.SIGUSR1: lift}
+    previous = {s: signal.signal(s, h) for s, h in handlers.items()}
+    try:
+        print(link if link is not None else rig.slave_path, flush=True)
+        rig.run()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        rig.close()
+        if rig.trace is not None:
+            rig.trace.close()
+        if link is not None:
+            try:
+                link.unlink()
+            except OSError:
+                pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the virtual device until SIGINT/SIGTERM or the disconnect time."""
+    args = build_parser().parse_args(argv)
+    try:
+        core, initial = build_core(args)
+    except CipError as err:
+        print(f'virtual_rig: error: {err}', file=sys.stderr)
+        return 2
     link = Path(args.link) if args.link else None
+    try:
+        trace = open(args.trace, 'w', encoding='ascii') if args.trace else None
+    except OSError as err:
+        print(f'virtual_rig: error: cannot write --trace {args.trace}: {err}', file=sys.stderr)
+        return 2
+    if trace is not None:
+        trace.write(TRACE_HEADER)
+    rig = VirtualRig(core, _faults(args), args.seed, trace=trace, lift_to=initial)
     try:
         if link is not None:
             if link.is_symlink():
@@ -752,23 +943,7 @@ def main(argv: list[str] | None = None) -> int:
         rig.close()
         print(f'virtual_rig: error: cannot create --link {link}: {err}', file=sys.stderr)
         return 2
-
-    def stop(signum: int, frame: FrameType | None) -> None:
-        rig.stop_requested = True
-
-    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        print(link if link is not None else rig.slave_path, flush=True)
-        rig.run()
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        rig.close()
-        if link is not None:
-            try:
-                link.unlink()
-            except OSError:
-                pass
+    _serve(rig, link)
     if args.stats:
         print(f'virtual_rig: ticks {core.tick_index} late {rig.late_ticks} frames_tx '
               f'{rig.frames_tx} dropped {rig.frames_dropped} tx_overflow {rig.tx_overflow} '

@@ -98,6 +98,8 @@ def describe(args: GraphArguments) -> list[NodeLaunch]:
             params['sim.wait_for_subscribers'] = 2
         if name == 'recorder' and args.bag_path:
             params['recorder.bag_path'] = args.bag_path
+        if name == 'recorder' and not args.sim:
+            params['recorder.record_ground_truth'] = False  # a rig has no ground truth
         nodes.append(NodeLaunch(name, name, CLASSES[name], params))
     return nodes
 

@@ -51,6 +51,7 @@ from cip_ros.topics import (
     ENCODER_COUNTS,
     JOINT_STATE,
     LOOP_TOPICS,
+    TRUE_STATE,
 )
 
 MESSAGE_CLASSES: dict[str, type] = {JOINT_STATE: JointState, ACCEL_STAMPED: AccelStamped,
@@ -118,7 +119,8 @@ class Recorder(CipNode):
                                     durability=LOOP_PUBLISHER_QOS.durability.name.lower(),
                                     depth=LOOP_PUBLISHER_QOS.depth)
         volatile = qos_profile_yaml(reliability='reliable', durability='volatile', depth=10)
-        topics = [(self.resolve_topic_name(t.name), t.msgtype) for t in LOOP_TOPICS]
+        topics = [(self.resolve_topic_name(t.name), t.msgtype) for t in LOOP_TOPICS
+                  if t is not TRUE_STATE or self.params.config.recorder.record_ground_truth]
         extra = [('/clock', CLOCK)] if self.sim_time else []
         if diagnostics:
             extra.append(('/diagnostics', DIAGNOSTIC_ARRAY))

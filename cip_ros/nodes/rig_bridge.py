@@ -1,0 +1,297 @@
+"""rig_bridge: the rig's serial device as a managed (lifecycle) node in place of plant_sim.
+
+It publishes ``encoder/counts`` (raw counts, unwrapped, stamped with the sample's latch
+time on the host's wall clock) for each STATE and sends one COMMAND for each
+``stepper/command``. The session is ROS-free (``cip_ros.device.bridge.RigSession``,
+docs/rig.md); this node maps it to transitions:
+
+- configure: open ``rig.port`` exclusively, IDENTIFY, refuse a device of another
+  protocol version, tick or resolution (FAILURE, the reason logged and on /diagnostics),
+  CONFIG with the limits of ``stepper.*`` and ``rig.command_timeout_s``;
+- activate: ARM on a fresh, fault-free STATE (FAILURE on a faulted device), then stream;
+- deactivate: DISARM and wait for a STATE with the outputs off; cleanup: close the port;
+- shutdown and the error path: DISARM without waiting, close the port.
+
+A lost device, a driver fault, an end stop, a device restart or a cart that moves
+against the steps (``encoder.cart_sign``, ``rig.direction_check_m``) while configured
+takes the error path (the transition out returns ERROR, ``on_error`` closes the port:
+unconfigured) and says so on /diagnostics; the cart stops on the device's own command
+timeout. Frames come from the serial link's reader thread: ``rig.handoff: task`` hands
+each burst to the executor as a task, ``timer`` drains them at the sample rate.
+
+Real time only: ``mode: lockstep`` is refused (a rig has no /clock).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from typing import Any
+
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.task import Future
+from rclpy.timer import Timer
+from sensor_msgs.msg import JointState
+
+from cip_ros import conversions as conv
+from cip_ros.core.config import Config
+from cip_ros.core.errors import ConfigError, MessageError
+from cip_ros.core.health import Health
+from cip_ros.core.records import EncoderCounts
+from cip_ros.device.bridge import RigSession
+from cip_ros.device.checks import device_limits
+from cip_ros.device.errors import DeviceError
+from cip_ros.device.protocol import Configure
+from cip_ros.nodes.base import CipNode
+from cip_ros.nodes.diagnostics import NodeStatus
+from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
+from cip_ros.nodes.spin import spin_nodes
+from cip_ros.topics import ENCODER_COUNTS, JOINT_POSITIONS, STEPPER_COMMAND
+
+SUCCESS, FAILURE, ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
+                           TransitionCallbackReturn.ERROR)
+WATCH_PERIOD_S = 0.02
+"""How often the link's own reports are looked at when no frame wakes the node (s)."""
+
+
+class RigBridge(CipNode, LifecycleNode):
+    """Owns the serial port; streams samples and commands while active."""
+
+    NAME = 'rig_bridge'
+    TASK = 'device'
+    USES_SIM_TIME_IN_LOCKSTEP = False
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.session: RigSession | None = None
+        self.lifecycle = 'unconfigured'
+        self.params = self.declare_config(self._prepare)  # read at every configure
+        config = self.params.config
+        self.device_error: str | None = None
+        self.finished: Future[bool] = Future()
+        """Done (False) once the error path has run: a composed rig process ends then."""
+        self._drain_timer: Timer | None = None
+        self._counts_out = conv.CountsOut()
+        self._stepper_in = conv.StepperIn()
+        self._positions_in = conv.PositionsIn()
+        self.counts_pub = self.create_lifecycle_publisher(JointState, ENCODER_COUNTS.name,
+                                                          LOOP_PUBLISHER_QOS)
+        self.subscribe(JointState, STEPPER_COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS,
+                       raw=True)
+        self.subscribe(JointState, JOINT_POSITIONS.name, self._on_position,
+                       LOOP_SUBSCRIBER_QOS, raw=True)
+        self.start_diagnostics(config.diagnostics_period_s)
+        self.every(WATCH_PERIOD_S, self._drain)
+
+    @staticmethod
+    def _prepare(config: Config) -> Configure:
+        if config.mode != 'realtime':
+            raise ConfigError(f'mode = {config.mode}: a rig runs in real time only (it has no '
+                              f'/clock); give mode:=realtime')
+        return device_limits(config)
+
+    # Lifecycle ------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Open the port, IDENTIFY, check the device, CONFIG."""
+        config = self.params.config
+        self.device_error = None
+        session = RigSession(config)
+        try:
+            session.connect()
+        except DeviceError as err:
+            return self._refused('configure', str(err))
+        self.session = session
+        if self.diagnostics is not None:
+            self.diagnostics.hardware_id = session.hardware_id()
+        if config.rig.handoff == 'task':
+            session.wake = self._schedule
+        else:
+            self._drain_timer = self.every(config.dt_s, self._drain)
+        self.get_logger().info(f'configured: {session.hardware_id()}, CONFIG '
+                               f'{tuple(session.limits[1:])}')
+        self._log_events(session)
+        self.lifecycle = 'inactive'
+        return SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """ARM on a fresh, fault-free STATE; stream."""
+        session = self.session
+        assert session is not None
+        try:
+            session.arm()
+        except DeviceError as err:
+            if session.failure is None:
+                return self._refused('activate', str(err))
+            self.device_error = f'activate: {err}'
+            return ERROR
+        session.streaming = True
+        self.lifecycle = 'active'
+        self.get_logger().info('active: the device is armed; streaming samples and commands')
+        self._log_events(session)
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """DISARM and wait for the outputs off (ERROR on the error path)."""
+        super().on_deactivate(state)
+        session = self.session
+        assert session is not None
+        self.lifecycle = 'inactive'
+        if self.device_error is not None:
+            session.disarm_best_effort()
+            return ERROR
+        try:
+            session.disarm(wait=True)
+        except DeviceError as err:
+            self._fail(f'deactivate: {err}')
+            return ERROR
+        self.get_logger().info('inactive: the device is disarmed, its outputs are off')
+        return SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the port (ERROR on the error path)."""
+        self._close()
+        return ERROR if self.device_error is not None else SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """DISARM without waiting; close the port."""
+        self._close()
+        self.lifecycle = 'finalized'
+        return SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """The error path: DISARM without waiting, close the port; unconfigured."""
+        self._close()
+        self.get_logger().error(f'unconfigured after a device error: {self.device_error}; '
+                                f'configure again once the device is back')
+        if not self.finished.done():
+            self.finished.set_result(False)
+        self.publish_status()
+        return SUCCESS
+
+    def _close(self) -> None:
+        if self._drain_timer is not None:
+            self._drain_timer.cancel()
+            self.destroy_timer(self._drain_timer)
+            self._drain_timer = None
+        if self.session is not None:
+            self.session.disarm_best_effort()
+            self.session.close()
+        self.session = None
+        self.lifecycle = 'unconfigured'
+
+    def _refused(self, transition: str, reason: str) -> TransitionCallbackReturn:
+        self.device_error = f'{transition} refused: {reason}'
+        self.get_logger().error(self.device_error)
+        self.publish_status()
+        return FAILURE
+
+    def _fail(self, reason: str) -> None:
+        """A device error while configured: say so, then leave through the error path."""
+        if self.device_error is not None:
+            return
+        self.device_error = reason
+        self.get_logger().error(f"device error: {reason}; the cart stops on the device's "
+                                f'command timeout')
+        self.publish_status()
+        if self.lifecycle == 'active':
+            self.trigger_deactivate()
+        elif self.lifecycle == 'inactive':
+            self.trigger_cleanup()
+
+    def enter_safe_state(self, reason: str) -> None:
+        """A fault of this node's code: the device is disarmed and left."""
+        self._fail(reason)
+
+    def destroy_node(self) -> None:
+        """Disarm (waiting for the outputs off) and close the port before the node goes."""
+        if self.lifecycle == 'active':
+            self.trigger_deactivate()
+        if self.session is not None:
+            self.trigger_cleanup()
+        super().destroy_node()
+
+    # Frames and commands --------------------------------------------------------------
+    def _schedule(self) -> None:
+        executor = self.executor  # called in the serial reader thread
+        if executor is not None:
+            executor.create_task(self._drain)
+
+    def _drain(self) -> None:
+        session = self.session
+        if session is None:
+            return
+        try:
+            for sample in session.pump():
+                self.counts_pub.publish(self._counts_out.write(
+                    EncoderCounts(sample.cart_counts, sample.pendulum_counts), sample.stamp_ns))
+        except Exception as err:  # the node's safe state instead of a dead process
+            self._callback_failed('frame handling', err)
+            return
+        self._after(session)
+
+    def _after(self, session: RigSession) -> None:
+        if session.events:
+            self._log_events(session)
+        if session.failure is not None:
+            self._fail(session.failure)
+
+    def _log_events(self, session: RigSession) -> None:
+        while session.events:
+            level, text = session.events.popleft()
+            if level >= logging.WARNING:
+                self.log.warning(text[:40], text)
+            else:
+                self.get_logger().info(text)
+
+    def _on_command(self, data: bytes) -> None:
+        session = self.session
+        if session is None or not session.streaming:
+            return
+        try:
+            stamp_ns, rate_hz, total = self._stepper_in.read(data)
+        except MessageError as err:
+            self.log.reject('stepper command', err)
+            return
+        refusal = session.command(stamp_ns, rate_hz, total)
+        if refusal is None:
+            self.monitor.output(stamp_ns)
+        else:
+            self.log.warning('command', f'stepper command not sent: {refusal}')
+        self._after(session)
+
+    def _on_position(self, data: bytes) -> None:
+        session = self.session
+        if session is not None and session.streaming:
+            with contextlib.suppress(MessageError):  # its consumers reject and count it
+                stamp_ns, positions = self._positions_in.read(data)
+                if session.position_sample(stamp_ns, positions.cart_position_m):
+                    self._after(session)
+
+    # Diagnostics ----------------------------------------------------------------------
+    def health(self) -> NodeStatus:
+        """ERROR after a device error; WARN when limits acted or commands were refused."""
+        session = self.session
+        values: list[tuple[str, Any]] = [('lifecycle_state', self.lifecycle)]
+        if session is not None:
+            values += session.values()
+        if self.device_error is not None:
+            return Health.ERROR, self.device_error, values
+        if session is None:
+            return Health.OK, 'unconfigured: no device', values
+        if self.lifecycle != 'active':
+            return Health.OK, 'inactive: connected, the device disarmed', values
+        mode = dict(values).get('device_mode', 'n/a')
+        grown = session.grown()
+        if grown:
+            return Health.WARN, f'active, device {mode}; since the last report: ' \
+                                f'{", ".join(grown)}', values
+        return Health.OK, f'active, device {mode}', values
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the bridge unconfigured; ``ros2 lifecycle set`` configures and activates it."""
+    return spin_nodes([RigBridge], args, fresh_process=True)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

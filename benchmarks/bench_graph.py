@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_graph.py [--runs 3] [--seconds 10]
 
 1. lock-step, composed (sim_graph layout): the 50 s stabilisation scenario; speed
-   factor = simulated time / wall time from the first sample to the last.
+   factor = simulated time / wall time from the first sample to the last; then the same
+   with the recorder writing every topic into a bag (``recorded``).
 2. real time, composed: the fraction of 1 ms cycles that ran at a new command
    (``applied``), and of those that ran at the reply to their own sample
    (``in_time``), end-to-end latency measured at the plant (encoder sample stamp ->
@@ -25,6 +26,7 @@ import signal
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 from rclpy.node import Node
@@ -44,12 +46,14 @@ def _cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def composed(mode: str, seconds: float, domain: int) -> dict[str, float]:
-    """One in-process run; figures from the plant node itself."""
+def composed(mode: str, seconds: float, domain: int, bag: Path | None = None
+             ) -> dict[str, float]:
+    """One in-process run (recorded into ``bag`` when given); figures from the plant."""
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     marks: dict[str, float] = {}
     created: list[Node] = []
-    factories = compose(GraphArguments(), created=created)
+    graph = GraphArguments(record=bag is not None, bag_path=str(bag) if bag else '')
+    factories = compose(graph, created=created)
     make_plant = factories[0]
 
     def plant() -> Node:
@@ -156,16 +160,23 @@ def main() -> None:
     parser.add_argument('--runs', type=int, default=3)
     parser.add_argument('--seconds', type=float, default=10.0,
                         help='length of each real-time run (s)')
-    parser.add_argument('--only', choices=('lockstep', 'composed', 'five'), action='append')
+    parser.add_argument('--only', choices=('lockstep', 'recorded', 'composed', 'five'),
+                        action='append')
     args = parser.parse_args()
-    only = set(args.only or ('lockstep', 'composed', 'five'))
+    only = set(args.only or ('lockstep', 'recorded', 'composed', 'five'))
     domain = 60 + os.getpid() % 30
     logdir = Path('/tmp') / f'cip_bench_{os.getpid()}'
     logdir.mkdir(exist_ok=True)
     if 'lockstep' in only:
         rows = [composed('lockstep', 50.0, domain + i) for i in range(args.runs)]
-        _print('lock-step, composed, 50 s stabilisation (target speed_x >= 3)',
+        _print('lock-step, composed, 50 s stabilisation (target speed_x >= 5)',
                [{k: r[k] for k in ('wall_s', 'speed_x', 'cpu_cores')} for r in rows])
+    if 'recorded' in only:
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = [composed('lockstep', 50.0, domain + 5 + i, Path(tmp) / f'bag{i}')
+                    for i in range(args.runs)]
+        _print('lock-step, composed, with the recorder, 50 s stabilisation (target speed_x '
+               '>= 4)', [{k: r[k] for k in ('wall_s', 'speed_x', 'cpu_cores')} for r in rows])
     if 'composed' in only:
         rows = [composed('realtime', args.seconds, domain + 10 + i) for i in range(args.runs)]
         _print(f'real time, composed, {args.seconds:g} s (targets: applied >= 0.995, '

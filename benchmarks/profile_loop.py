@@ -1,7 +1,7 @@
 """Where the composed loop's CPU goes: per node and per callback, per sample.
 
     .venv/bin/python benchmarks/profile_loop.py [--mode realtime|lockstep] [--seconds 10]
-        [--cprofile N]
+        [--record] [--cprofile N]
 
 Runs the composed graph (sim_graph's layout) with ``CIP_ROS_PROFILE=1``, which counts the
 thread CPU time of every guarded callback (``time.thread_time_ns``: CPU time, so another
@@ -20,6 +20,7 @@ import os
 import pstats
 import resource
 import sys
+import tempfile
 
 os.environ['CIP_ROS_PROFILE'] = '1'
 
@@ -37,14 +38,16 @@ def _cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run(mode: str, seconds: float, profile: cProfile.Profile | None) -> tuple[int, float]:
-    """One composed run; (loop samples, process CPU seconds of the run)."""
+def run(mode: str, seconds: float, profile: cProfile.Profile | None,
+        bag: str = '') -> tuple[int, float]:
+    """One composed run (recorded into ``bag`` when given); (samples, process CPU s)."""
     os.environ['ROS_DOMAIN_ID'] = str(40 + os.getpid() % 40)
     created: list[Node] = []
     cpu0 = _cpu_s()
     if profile is not None:
         profile.enable()
-    code = spin_nodes(compose(GraphArguments(mode=mode), created=created),
+    graph = GraphArguments(mode=mode, record=bool(bag), bag_path=bag)
+    code = spin_nodes(compose(graph, created=created),
                       ['profile_loop', '--ros-args', '-p', f'sim.duration_s:={seconds}'],
                       until=plant_finished)
     if profile is not None:
@@ -61,9 +64,12 @@ def main() -> None:
     parser.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime')
     parser.add_argument('--seconds', type=float, default=10.0)
     parser.add_argument('--cprofile', type=int, default=0, metavar='N')
+    parser.add_argument('--record', action='store_true', help='with the recorder')
     args = parser.parse_args()
     profile = cProfile.Profile() if args.cprofile else None
-    samples, cpu = run(args.mode, args.seconds, profile)
+    with tempfile.TemporaryDirectory() as tmp:
+        samples, cpu = run(args.mode, args.seconds, profile,
+                           f'{tmp}/bag' if args.record else '')
     print(f'{args.mode}, composed, {args.seconds:g} s: {samples} samples, process CPU '
           f'{cpu / samples * 1e6:.1f} us per sample')
     rows = sorted(CALLBACK_CPU.items(), key=lambda kv: -kv[1][1])

@@ -17,6 +17,7 @@ ACCEL_STAMPED = 'geometry_msgs/msg/AccelStamped'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
 FLOAT64 = 'std_msgs/msg/Float64'
+INT64 = 'std_msgs/msg/Int64'
 BOOL = 'std_msgs/msg/Bool'
 TRIGGER = 'std_srvs/srv/Trigger'
 
@@ -76,13 +77,19 @@ ARMED = Topic(
     'true', rate='on change', qos='latched')
 CLOCK_TOPIC = Topic(
     '/clock', CLOCK, 'plant_sim (lock-step)', 'every loop node (use_sim_time)',
-    'simulated time: the stamp of the current sample', qos='clock')
+    'simulated time: the stamp of the current sample', rate='every 5 ms of simulated time',
+    qos='clock')
 DIAGNOSTICS = Topic(
     '/diagnostics', DIAGNOSTIC_ARRAY, 'every node', 'recorder, monitoring, '
     'diagnostic_aggregator',
     'one DiagnosticStatus per node, named "<node>: <task>": loop rate, latency, rejected and '
     'dropped counts, armed / tripped / watchdog state (docs/diagnostics.md)',
     rate='every diagnostics_period_s, and at once on a safety event', qos='diagnostics')
+RECORDER_PROGRESS = Topic(
+    'recorder/progress', INT64, 'recorder (lock-step)', 'plant_sim',
+    'stamp (ns) of the newest encoder sample in the bag (-1 before the first), every 100 '
+    'samples: a lock-step plant keeps at most 0.5 s of samples ahead of it, so a recorder '
+    'in a process of its own loses nothing', rate='every 100 samples', qos='latched')
 PUSH = Topic(
     'push', FLOAT64, 'a test or an operator', 'plant_sim',
     'simulation only: a push on the pendulum, data = change of theta_dot (rad/s), applied '
@@ -91,7 +98,7 @@ PUSH = Topic(
 LOOP_TOPICS = (ENCODER_COUNTS, JOINT_POSITIONS, STATE_ESTIMATE, COMMAND, STEPPER_COMMAND,
                APPLIED_ACCELERATION, DISTURBANCE, TRUE_STATE)
 """Every per-sample topic, in loop order (recorded at the sample rate)."""
-ALL_TOPICS = (*LOOP_TOPICS, ARMED, CLOCK_TOPIC, DIAGNOSTICS, PUSH)
+ALL_TOPICS = (*LOOP_TOPICS, ARMED, CLOCK_TOPIC, DIAGNOSTICS, RECORDER_PROGRESS, PUSH)
 
 
 class Service(NamedTuple):

@@ -16,6 +16,7 @@
         <topics subscribe="ALLOW">
           <topic>stepper/command</topic>
           <topic>push</topic>
+          <topic>recorder/progress</topic>
         </topics>
         <services reply="ALLOW">
           <service>~/describe_parameters</service>
@@ -151,6 +152,7 @@
         <profile ns="/cip" node="recorder">
         <topics publish="ALLOW">
           <topic>/diagnostics</topic>
+          <topic>recorder/progress</topic>
           <topic>/rosout</topic>
           <topic>/parameter_events</topic>
         </topics>

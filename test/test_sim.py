@@ -12,7 +12,13 @@ from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import PlantState
 from cip_ros.core.scenarios import get_scenario
 from cip_ros.sim.cycles import CycleCounter
-from cip_ros.sim.pacing import HOLD_PERIOD_NS, HoldGate, LockstepPacer, TickMeter
+from cip_ros.sim.pacing import (
+    HOLD_PERIOD_NS,
+    HoldGate,
+    LockstepPacer,
+    RecorderGate,
+    TickMeter,
+)
 from cip_ros.sim.pulse_generator import PulseGenerator
 from cip_ros.sim.rig import SimulatedRig
 
@@ -211,3 +217,18 @@ def test_end_stops_are_counted() -> None:
     rig = SimulatedRig(Config(), scenario)
     rig.apply(8000.0, 8)
     assert rig.at_end_stop and rig.end_stop_hits == 1
+
+
+def test_the_recorder_gate_holds_samples_beyond_the_lead_while_a_recorder_is_there() -> None:
+    gate = RecorderGate(lead_ns=500)
+    assert not gate.must_hold(10_000)  # no recorder: the run goes as fast as it goes
+    gate.present = True
+    assert gate.must_hold(0)  # a recorder that has not reported yet
+    gate.report(-1)  # subscribed, nothing recorded
+    assert not gate.must_hold(0) and not gate.must_hold(499) and gate.must_hold(500)
+    gate.report(1000)
+    assert not gate.must_hold(1500) and gate.must_hold(1501)
+    gate.report(200)  # a late report never moves the progress back
+    assert not gate.must_hold(1500)
+    gate.present = False  # the recorder went: nothing to wait for
+    assert not gate.must_hold(10**9)

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 import math
+from typing import Any
 
 from cip_ros.core.config import StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
+from cip_ros.core.health import Health
 from cip_ros.core.records import StepperCommand
-from cip_ros.core.safety import RailGuard
+from cip_ros.core.safety import CommandGate, CommandWatchdog, RailGuard
 
 
 def ramp_to_stop(velocity_m_s: float, step_m_s: float) -> float:
@@ -145,3 +147,35 @@ class CartDrive:
         if out.acceleration_limited or out.rate_limited:
             self.limited_samples += 1
         return out, d, False
+
+
+def driver_status(gate: CommandGate, drive: CartDrive, watchdog: CommandWatchdog | None,
+                  now_ns: int, commanded: bool) -> tuple[Health, str, list[tuple[str, Any]]]:
+    """The stepper driver's health: following, ramping or stopped; ERROR while refusing.
+
+    ``watchdog`` is None in lock-step (off: the plant waits for every command);
+    ``commanded``: whether any command has been followed yet.
+    """
+    state = watchdog.state if watchdog is not None else 'off (lockstep)'
+    if gate.refusing is not None:
+        level, message = Health.ERROR, f'following no command: {gate.refusing}'
+    elif state == 'ramping':
+        level, message = Health.WARN, 'no command: ramping the cart to a stop'
+    elif state == 'stopped':
+        level, message = Health.WARN, 'no command: cart stopped'
+    elif not commanded:
+        level, message = Health.OK, 'waiting for the first command'
+    else:
+        level, message = Health.OK, 'following commands'
+    if level is Health.OK and not drive.referenced and commanded:
+        level, message = Health.WARN, f'{message}; position not referenced to the encoder'
+    age: Any = watchdog.age_s(now_ns) * 1e3 if watchdog is not None else 'n/a'
+    gap_ms: Any = watchdog.window() if watchdog is not None else 'n/a'
+    return level, message, [
+        ('watchdog', state), ('watchdog_stops', watchdog.stops if watchdog else 0),
+        ('command_age_ms', age), ('command_gap_max_ms', gap_ms),
+        ('position_m', drive.position_m), ('velocity_m_s', drive.driver.velocity_m_s),
+        ('position_referenced', drive.referenced), ('rereferences', drive.rereferences),
+        ('controller_armed', gate.controller_armed), ('commanders', gate.commanders),
+        ('refused_commands', gate.refused), ('rail_brake_samples', drive.braked_samples),
+        ('limited_samples', drive.limited_samples), ('dropped_samples', 0)]

@@ -139,7 +139,7 @@ class Interfaces:
 INTERFACES: dict[str, Interfaces] = {
     'plant_sim': Interfaces(
         publish=('encoder/counts', 'ground_truth/state', '/clock', '/diagnostics'),
-        subscribe=('stepper/command', 'push')),
+        subscribe=('stepper/command', 'push', 'recorder/progress')),
     'rig_bridge': Interfaces(
         publish=('encoder/counts', '/diagnostics', '~/transition_event'),
         subscribe=('stepper/command',),
@@ -160,7 +160,7 @@ INTERFACES: dict[str, Interfaces] = {
                  '/diagnostics'),
         subscribe=('command', 'joint_states', 'controller/armed', '/clock')),
     'recorder': Interfaces(
-        publish=('/diagnostics',),
+        publish=('/diagnostics', 'recorder/progress'),
         subscribe=('encoder/counts', 'joint_states', 'state_estimate', 'command',
                    'stepper/command', 'stepper/applied_acceleration', 'disturbance',
                    'ground_truth/state', '/clock', '/diagnostics')),

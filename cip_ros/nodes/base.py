@@ -43,6 +43,7 @@ from cip_ros.nodes.clocks import resettable_timer_clock
 from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
 from cip_ros.nodes.logs import route_core_logging, ThrottledLog
 from cip_ros.nodes.parameters import NodeParameters
+from cip_ros.sim.pacing import CLOCK_PERIOD_NS
 
 Prepared = TypeVar('Prepared')
 PROFILE = os.environ.get('CIP_ROS_PROFILE', '') not in ('', '0')
@@ -110,6 +111,8 @@ class CipNode(Node):
         self.diagnostics: NodeDiagnostics | None = None
         self._max_age_ns = 0
         self._max_future_ns = 0
+        self._lockstep_future_ns = 0
+        self._sim_now_ns = -1 << 62  # lock-step: the newest reading of the /clock
 
     # Parameters ---------------------------------------------------------------------
     def declare_config(self, prepare: Callable[[Config], Prepared],
@@ -209,18 +212,25 @@ class CipNode(Node):
         """Take the input-age and future-stamp limits of ``safety.*``."""
         self._max_age_ns = int(round(config.safety.max_input_age_s * 1e9))
         self._max_future_ns = int(round(config.safety.max_future_s * 1e9))
+        self._lockstep_future_ns = self._max_future_ns + CLOCK_PERIOD_NS
 
     def check_input_time(self, stamp_ns: int) -> None:
         """Raise MessageError for an input stamp too old (real time) or ahead of now.
 
-        Now is the wall clock in real time and the simulation's /clock in lock-step.
+        Now is the wall clock in real time and the simulation's /clock in lock-step, where
+        the limit is ``safety.max_future_s`` plus the /clock period (CLOCK_PERIOD_NS).
         """
         if self.realtime:
             now = time.time_ns()
             check_sample_age(stamp_ns, now, self._max_age_ns)
             check_not_future(stamp_ns, now, self._max_future_ns)
-        else:
-            check_not_future(stamp_ns, self.get_clock().now().nanoseconds, self._max_future_ns)
+        elif stamp_ns > self._sim_now_ns + self._lockstep_future_ns:
+            # Simulated time only grows: a stamp within the limit of an older reading is
+            # within it of the current one, so the clock is read only when it might not be.
+            # /clock comes every CLOCK_PERIOD_NS of simulated time, so it may lag the newest
+            # sample by up to that.
+            self._sim_now_ns = self.get_clock().now().nanoseconds
+            check_not_future(stamp_ns, self._sim_now_ns, self._lockstep_future_ns)
 
     # Diagnostics ----------------------------------------------------------------------
     def publish_status(self) -> None:

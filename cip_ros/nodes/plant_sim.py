@@ -4,10 +4,13 @@ It adapts ``cip_ros.sim.rig.SimulatedRig`` (plant, encoders, pulse generator) to
 and timers; the time modes' rules are in ``cip_ros.sim.pacing`` and the cycle accounting
 in ``cip_ros.sim.cycles`` (docs/time.md):
 
-- ``lockstep``: publishes /clock and advances one sample only when the stepper command
-  for the current sample has come back (deterministic, faster than real time); a sample
-  is resent after ``sim.resend_timeout_s``, and once the loop has run, no command for
-  ``safety.stall_timeout_s`` ends the run with an error (exit code 2).
+- ``lockstep``: publishes /clock (every ``CLOCK_PERIOD_NS`` of simulated time) and
+  advances one sample only when the stepper command for the current sample has come
+  back (deterministic, faster than real time); a sample is resent after
+  ``sim.resend_timeout_s``, and once the loop has run, no command for
+  ``safety.stall_timeout_s`` ends the run with an error (exit code 2). With a recorder
+  that reports its progress (``recorder/progress``) it stays within
+  ``RECORDER_LEAD_NS`` of it, so a recorder in a process of its own loses nothing.
 - ``realtime``: steps on a 1 kHz steady-clock timer at the newest stepper command, like
   the rig's pulse generator, whose command timeout (``safety.pulse_timeout_s``) ramps the
   cart to a stop when the commands stop. Until a stepper command answers one of its
@@ -27,7 +30,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Int64
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
@@ -37,14 +40,17 @@ from cip_ros.core.scenarios import get_scenario, Scenario
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import NodeStatus
 from cip_ros.nodes.logs import RateLimit
-from cip_ros.nodes.qos import INPUT_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
+from cip_ros.nodes.qos import INPUT_QOS, LATCHED_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.sim.session import SimSession
-from cip_ros.topics import ENCODER_COUNTS, PUSH, STEPPER_COMMAND, TRUE_STATE
+from cip_ros.topics import (
+    ENCODER_COUNTS,
+    PUSH,
+    RECORDER_PROGRESS,
+    STEPPER_COMMAND,
+    TRUE_STATE,
+)
 
-MISSED_WARN_FRACTION = 0.05
-"""Real time: the status turns WARN when at least this share of a period's samples got no
-command in time; below it the count is only reported."""
 PUSH_RATE_HZ = 50.0
 """Pushes taken per second at most; more are counted and dropped unread."""
 LOCKSTEP_WATCH_PERIOD_S = 0.01
@@ -70,6 +76,7 @@ class PlantSim(CipNode):
         self._counts_out = conv.CountsOut()
         self._truth_out = conv.StateOut()
         self._clock_out = conv.ClockOut()
+        self.recorder = self.session.recorder
         self._command_in = conv.StepperIn()
         self.counts_pub = self.create_publisher(JointState, ENCODER_COUNTS.name,
                                                 LOOP_PUBLISHER_QOS)
@@ -78,6 +85,9 @@ class PlantSim(CipNode):
         self.subscribe(JointState, STEPPER_COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS,
                        raw=True)
         self.subscribe(Float64, PUSH.name, self._on_push, INPUT_QOS, raw=True)
+        if self.lockstep:
+            self.subscribe(Int64, RECORDER_PROGRESS.name, self._on_recorder_progress,
+                           LATCHED_QOS)
         self.start_diagnostics(config.diagnostics_period_s)
         if self.lockstep:
             self._timer = self.every(LOCKSTEP_WATCH_PERIOD_S, self._lockstep_watch)
@@ -107,8 +117,12 @@ class PlantSim(CipNode):
     def _publish_sample(self, resend: bool = False) -> None:
         stamp_ns = self.session.stamp_ns
         if self.lockstep:
-            self.clock_pub.publish(self._clock_out.write(stamp_ns))
-            self.session.pacer.sent(time.monotonic_ns(), resend)
+            if not resend and self.recorder.hold(stamp_ns):
+                return  # sent when the recorder has caught up
+            pacer = self.session.pacer
+            if pacer.clock_due(stamp_ns, resend):
+                self.clock_pub.publish(self._clock_out.write(stamp_ns))
+            pacer.sent(time.monotonic_ns(), resend)
         self._publish_counts(stamp_ns)  # the loop's input first, then the analysis topic
         self.truth_pub.publish(self._truth_out.write(self.rig.state, stamp_ns))
         if self.rig.at_end_stop:
@@ -132,7 +146,10 @@ class PlantSim(CipNode):
             return False
         if self.rig.fault is not None:
             self._finish(False, f'simulation fault: {self.rig.fault}; the run ends')
-        else:
+        elif not (self.lockstep and self.recorder.behind_at_end(time.monotonic_ns())):
+            if self.recorder.timed_out:
+                self.get_logger().warning('the recorder has not reported the last sample; '
+                                          'ending the run')
             self._finish(True, self.summary())
         return True
 
@@ -173,9 +190,26 @@ class PlantSim(CipNode):
             self.monitor.output(stamp)
             self._publish_sample()
 
+    def _on_recorder_progress(self, msg: Int64) -> None:
+        self.recorder.report(int(msg.data))
+        if self.finished.done():
+            return
+        if self.recorder.held:
+            self._publish_sample()
+        elif self.session.started:
+            self._end_if_done()
+
     # Timers -------------------------------------------------------------------------
     def _lockstep_watch(self) -> None:
         session = self.session
+        topic = self.resolve_topic_name(RECORDER_PROGRESS.name)
+        self.recorder.present = self.count_publishers(topic) > 0
+        if self.recorder.held:
+            if not self.recorder.must_hold(session.stamp_ns):  # the recorder went
+                self._publish_sample()
+            return
+        if session.started and not self.finished.done() and self._end_if_done():
+            return  # waiting for the recorder to report the last sample
         if not session.started:
             if self._ready():
                 session.lockstep_start()
@@ -237,35 +271,10 @@ class PlantSim(CipNode):
     # Diagnostics ----------------------------------------------------------------------
     def health(self) -> NodeStatus:
         """Running, holding or finished; WARN on missed cycles, ERROR on a stall or end stop."""
-        cycles = self.cycles.values()
-        missed, ticks = cycles[2][1], cycles[3][1]
-        mode, rig = self.params.config.mode, self.rig
-        level, message = Health.OK, f'{mode}: running'
-        if not self.session.started:
-            message = (f'{mode}: holding the pendulum until the loop answers'
-                       if self.gate.held else f'{mode}: waiting for the graph')
-        elif self.finished.done():
-            message = f'{mode}: finished'
-        if not self.lockstep and ticks and missed >= MISSED_WARN_FRACTION * ticks:
-            level = Health.WARN
-            message = f'realtime: the loop missed {missed} of {ticks} samples in the last period'
+        level, message, values = self.session.health(self.finished.done(), self.pushes.dropped)
+        if level is Health.WARN:
             self.get_logger().warning(f'{message} (no stepper command in time)')
-        if self.session.stalled:
-            level, message = Health.ERROR, f'lockstep: loop stalled at sample {rig.plant.sample}'
-        if rig.end_stop_hits:
-            level = Health.ERROR
-            message = f'cart reached the end stop ({rig.end_stop_hits} samples)'
-        if rig.fault is not None:
-            level, message = Health.ERROR, f'simulation fault: {rig.fault}'
-        return level, message, [
-            ('mode', mode), ('sample', rig.plant.sample), *cycles,
-            *self.session.ticks.values(), ('resent_samples', self.session.pacer.resent),
-            ('held_samples', self.gate.held), ('pulse_timeout_samples', rig.pulses.ramp_samples),
-            ('stalled', self.session.stalled),
-            ('end_stop_hits', rig.end_stop_hits), ('dropped_pushes', self.pushes.dropped),
-            ('cart_position_m', rig.state[0]), ('pendulum_angle_rad', rig.state[2]),
-            ('dropped_samples', self.cycles.missed)]
-
+        return level, message, values
 
 def main(args: list[str] | None = None) -> int:
     """Run plant_sim until its scenario ends (or forever with sim.duration_s < 0)."""

@@ -2,9 +2,9 @@
 
 Raw subscriptions hand the CDR bytes straight to the BagWriter (MCAP or sqlite3), so
 recording costs no deserialisation. Each message is logged with the time of the data's
-clock: simulated time in lock-step (the recorder then follows /clock, which it records
-too, so ``ros2 bag play --clock`` replays the run in its own time), the wall clock in real
-time. The bag is closed in ``destroy_node`` (complete on SIGINT/SIGTERM); chunks or
+clock: simulated time in lock-step (the newest /clock the recorder has recorded, so
+``ros2 bag play --clock`` replays the run in its own time), the wall clock in real time.
+The bag is closed in ``destroy_node`` (complete on SIGINT/SIGTERM); chunks or
 transactions are closed every ``recorder.flush_period_s``, bounding the loss after a
 SIGKILL (``repair`` makes the rest readable).
 
@@ -14,6 +14,11 @@ counts (the encoder driver and the recorder) starts only when every recorded top
 connected, and the publishers, which see a match some ms after the recorder does, have
 seen it too. Nothing is missed at the start, and the loop publishers stay volatile, so a
 tool that joins late gets live data only.
+
+In lock-step the recorder reports on ``recorder/progress`` the stamp of the newest encoder
+sample it has recorded, every PROGRESS_EVERY samples; the plant keeps within
+``cip_ros.sim.pacing.RECORDER_LEAD_NS`` of it, so a recorder in a process of its own,
+slower than the loop, slows the run instead of losing messages.
 
 A bag that can no longer be written (a full disk, an I/O error) ends the recording, not
 the loop: the recorder stops writing, reports ERROR on /diagnostics and closes what it
@@ -34,15 +39,22 @@ from rclpy.qos import QoSProfile
 from rclpy.subscription import Subscription
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Int64
 
 from cip_ros.bags import BagFailure, BagWriter, qos_profile_yaml
 from cip_ros.bags.errors import BagError
+from cip_ros.conversions import stamp_of_cdr
 from cip_ros.core.config import Config
-from cip_ros.core.errors import ConfigError
+from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.health import Health
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.qos import DIAGNOSTICS_RECORDER_QOS, LOOP_PUBLISHER_QOS, RECORDER_QOS
+from cip_ros.nodes.qos import (
+    DIAGNOSTICS_RECORDER_QOS,
+    LATCHED_QOS,
+    LOOP_PUBLISHER_QOS,
+    RECORDER_QOS,
+)
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import (
     ACCEL_STAMPED,
@@ -51,12 +63,17 @@ from cip_ros.topics import (
     ENCODER_COUNTS,
     JOINT_STATE,
     LOOP_TOPICS,
+    RECORDER_PROGRESS,
     TRUE_STATE,
 )
 
 MESSAGE_CLASSES: dict[str, type] = {JOINT_STATE: JointState, ACCEL_STAMPED: AccelStamped,
                                     DIAGNOSTIC_ARRAY: DiagnosticArray, CLOCK: Clock}
 GATE_PERIOD_S = 0.005
+NOT_RECORDING = 1 << 62
+"""The progress a recorder that stopped recording reports: beyond every sample."""
+PROGRESS_EVERY = 100
+"""Lock-step: the recorder reports its progress every this many encoder samples."""
 FLUSH_TIMER_S = 0.1
 
 
@@ -76,6 +93,7 @@ class Recorder(CipNode):
 
     NAME = 'recorder'
     TASK = 'bag'
+    USES_SIM_TIME_IN_LOCKSTEP = False  # its log time is the /clock it records
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -93,9 +111,19 @@ class Recorder(CipNode):
         metadata = {'sample_rate_hz': self.params.config.sample_rate_hz,
                     **self.params.prepared, 'time_base': 'sim' if self.sim_time else 'wall'}
         self.bag.set_metadata(metadata)
+        self._sim_now_ns = 0
+        self._progress_pub = self.create_publisher(Int64, RECORDER_PROGRESS.name, LATCHED_QOS) \
+            if self.sim_time else None
+        self._counts_recorded = 0
+        self._newest: dict[str, int] = {}
+        """Lock-step: the newest stamp recorded per loop topic."""
+        self._reported = -2
+        """Lock-step: the newest /clock it recorded, the log time of what comes next."""
         self._log_time: Callable[[], int] = (
-            (lambda: self.get_clock().now().nanoseconds) if self.sim_time else time.time_ns)
+            (lambda: self._sim_now_ns) if self.sim_time else time.time_ns)
         topics = self._register_topics(config.record_diagnostics)
+        self._loop_topics = {self.resolve_topic_name(t.name) for t in LOOP_TOPICS}
+        self._counts_topic = self.resolve_topic_name(ENCODER_COUNTS.name)
         gate = self.resolve_topic_name(ENCODER_COUNTS.name)
         self._subs: dict[str, Subscription[Any]] = {}
         self._pending = [(n, m) for n, m in topics if n == gate]
@@ -139,6 +167,10 @@ class Recorder(CipNode):
 
     def _writer(self, name: str) -> Callable[[bytes], None]:
         bag, log_time = self.bag, self._log_time
+        if name == '/clock':
+            return self._write_clock
+        if self.sim_time and name in self._loop_topics:
+            return lambda data: self._write_sample(name, data)
 
         def write(data: bytes) -> None:
             if self.failed is not None:
@@ -147,9 +179,48 @@ class Recorder(CipNode):
             bag.write(name, log_time(), data)  # a storage failure calls _on_bag_failure
         return write
 
+    def _write_sample(self, name: str, data: bytes) -> None:
+        # Lock-step: simulated time stands still until the sample's command is back, so
+        # every message of a sample is received at its stamp (the newest /clock may lag).
+        if self.failed is not None:
+            self.dropped_messages += 1
+            return
+        try:
+            stamp_ns = stamp_of_cdr(data)
+        except MessageError:
+            stamp_ns = -1  # its consumers reject it; the bag keeps it
+        self.bag.write(name, max(self._sim_now_ns, stamp_ns), data)
+        self._newest[name] = stamp_ns
+        if name == self._counts_topic:
+            self._counts_recorded += 1
+            if self._counts_recorded % PROGRESS_EVERY == 0:
+                self._report_progress()
+
+    def _report_progress(self) -> None:
+        # Lock-step: the plant stays within RECORDER_LEAD_NS of this (sim.pacing) and
+        # ends the run once it is the last sample. A sample is in the bag once every loop
+        # topic that has had a message has one of it.
+        progress = min(self._newest.values()) if self._newest else -1
+        if self._progress_pub is not None and progress != self._reported:
+            self._reported = progress
+            self._progress_pub.publish(Int64(data=progress))
+
+    def _write_clock(self, data: bytes) -> None:
+        # The simulated time, read from the message it records: the same time a
+        # use_sim_time clock would give, without a second /clock subscription.
+        try:
+            self._sim_now_ns = max(self._sim_now_ns, stamp_of_cdr(data))
+        except MessageError as err:
+            self.log.reject('clock', err)
+        if self.failed is not None:
+            self.dropped_messages += 1
+            return
+        self.bag.write('/clock', self._sim_now_ns, data)
+
     def _flush(self) -> None:
         if self.failed is None:
             self.bag.flush()
+            self._report_progress()  # also when fewer than PROGRESS_EVERY samples came
 
     def _on_bag_failure(self, failure: BagFailure) -> None:
         self._lost(f'{failure.reason} (while {failure.during}; {failure.lost_messages} '
@@ -163,6 +234,8 @@ class Recorder(CipNode):
         for sub in self._subs.values():
             self.destroy_subscription(sub)
         self._subs.clear()
+        if self._progress_pub is not None:  # a lock-step plant must not wait for it now
+            self._progress_pub.publish(Int64(data=NOT_RECORDING))
         if self.diagnostics is not None:
             self.diagnostics.publish()
 
@@ -190,6 +263,7 @@ class Recorder(CipNode):
             for name, msgtype in self._pending:
                 self._subscribe(name, msgtype)
         self._pending = []
+        self._report_progress()  # nothing recorded yet (-1): the plant may start
 
     def health(self) -> NodeStatus:
         """OK while recording; ERROR once the bag cannot be written."""

@@ -24,7 +24,6 @@ from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.disturbance import DisturbanceProfile
 from cip_ros.core.errors import MessageError
-from cip_ros.core.health import Health
 from cip_ros.core.records import StepperCommand
 from cip_ros.core.safety import (
     check_sample_age,
@@ -35,7 +34,7 @@ from cip_ros.core.safety import (
     Watchdog,
 )
 from cip_ros.core.scenarios import get_scenario
-from cip_ros.core.stepper import CartDrive
+from cip_ros.core.stepper import CartDrive, driver_status
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import NodeStatus
 from cip_ros.nodes.qos import LATCHED_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
@@ -275,31 +274,8 @@ class StepperDriverNode(CipNode):
     # Diagnostics -----------------------------------------------------------------------
     def health(self) -> NodeStatus:
         """Following, ramping or stopped; ERROR while refusing commands."""
-        watchdog = self.watchdog.state if self.realtime else 'off (lockstep)'
-        gate, drive = self.gate, self.drive
-        if gate.refusing is not None:
-            level, message = Health.ERROR, f'following no command: {gate.refusing}'
-        elif watchdog == 'ramping':
-            level, message = Health.WARN, 'no command: ramping the cart to a stop'
-        elif watchdog == 'stopped':
-            level, message = Health.WARN, 'no command: cart stopped'
-        elif self._last_stamp_ns < 0:
-            level, message = Health.OK, 'waiting for the first command'
-        else:
-            level, message = Health.OK, 'following commands'
-        if level is Health.OK and not drive.referenced and self._last_stamp_ns >= 0:
-            level, message = Health.WARN, f'{message}; position not referenced to the encoder'
-        age: Any = self.watchdog.age_s(time.monotonic_ns()) * 1e3 if self.realtime else 'n/a'
-        gap_ms: Any = self.watchdog.window() if self.realtime else 'n/a'
-        return level, message, [
-            ('watchdog', watchdog), ('watchdog_stops', self.watchdog.stops),
-            ('command_age_ms', age), ('command_gap_max_ms', gap_ms),
-            ('position_m', drive.position_m), ('velocity_m_s', self.driver.velocity_m_s),
-            ('position_referenced', drive.referenced), ('rereferences', drive.rereferences),
-            ('controller_armed', gate.controller_armed), ('commanders', gate.commanders),
-            ('refused_commands', gate.refused), ('rail_brake_samples', drive.braked_samples),
-            ('limited_samples', drive.limited_samples), ('dropped_samples', 0)]
-
+        return driver_status(self.gate, self.drive, self.watchdog if self.realtime else None,
+                             time.monotonic_ns(), self._last_stamp_ns >= 0)
 
 def _profile(config: Config) -> DisturbanceProfile:
     return get_scenario(config.scenario, config.scenario_file or None).disturbance

@@ -6,6 +6,9 @@
 - ``LockstepPacer``: lock-step. A sample whose command has not come back is resent
   after ``resend_timeout_s``; once the loop has run, no command for ``stall_timeout_s``
   is a stall (a tripped controller, a dead node) that ends the run.
+- ``CLOCK_PERIOD_NS``: lock-step, how often /clock goes out.
+- ``RecorderGate``: lock-step, with a recorder that reports its progress: the plant
+  holds a sample while the recorder is more than ``RECORDER_LEAD_NS`` behind.
 - ``HoldGate``: real time, before the start. Until a stepper command answers one of its
   samples the rig holds the pendulum at the initial state, as a hand holds it on the
   rig, and sends one encoder sample of it every ``HOLD_PERIOD_NS``.
@@ -14,6 +17,21 @@
 from __future__ import annotations
 
 from cip_ros.core.errors import ConfigError
+
+CLOCK_PERIOD_NS = 5_000_000
+"""Lock-step: /clock is published when this much simulated time has passed since the last
+one (and with every resent sample), as a simulator publishes its clock at a rate of its
+own. A node's clock then lags the newest sample by less than this, which its check of
+future stamps allows for (cip_ros.nodes.base). Each /clock costs every node that follows
+it a delivery; at every sample they made half the lock-step loop's cost."""
+
+RECORDER_LEAD_NS = 500_000_000
+"""Lock-step: how far (simulated time) the plant may run ahead of a recorder that reports
+its progress (RecorderGate): half the loop publishers' history of 1000 samples, which a
+recorder in another process must not fall behind or it loses messages."""
+
+RECORDER_DRAIN_NS = 5_000_000_000
+"""Lock-step, at the end: how long to wait for the recorder to report the last sample."""
 
 HOLD_PERIOD_NS = 100_000_000
 """Held: one encoder sample of the held pendulum this often (ns). Each one a connected
@@ -80,7 +98,15 @@ class LockstepPacer:
         self._stall_ns = int(stall_timeout_s * 1e9)
         self._sent_ns = 0
         self._since_ns = 0
+        self._next_clock_ns = -1 << 62
         self.resent = 0
+
+    def clock_due(self, stamp_ns: int, resend: bool) -> bool:
+        """Whether /clock goes out with the sample stamped ``stamp_ns`` (CLOCK_PERIOD_NS)."""
+        if resend or stamp_ns >= self._next_clock_ns:
+            self._next_clock_ns = stamp_ns + CLOCK_PERIOD_NS
+            return True
+        return False
 
     def sent(self, now_ns: int, resend: bool = False) -> None:
         """A sample went out (``resend``: the same one again)."""
@@ -123,3 +149,63 @@ class HoldGate:
     def open(self) -> bool:
         """Whether the rig may start: holding is off, or a held sample was answered."""
         return not self.enabled or self.answered
+
+
+class RecorderGate:
+    """Keeps a lock-step run within ``lead_ns`` of the recorder's progress.
+
+    In one process the recorder takes every message before the next sample; in a process
+    of its own it may fall behind, and once it is a publisher's history (1000 samples)
+    behind, messages are lost. The recorder reports the stamp of the newest sample in its
+    bag; while one is there (``present``) a sample more than the lead ahead of that, or
+    any sample before its first report, is held (:meth:`hold`). At the end the run waits
+    up to ``drain_ns`` for the report of its last sample (:meth:`behind_at_end`): the
+    messages still in flight would be lost when the graph's process exits.
+    """
+
+    def __init__(self, lead_ns: int = RECORDER_LEAD_NS,
+                 drain_ns: int = RECORDER_DRAIN_NS) -> None:
+        self.lead_ns = lead_ns
+        self.drain_ns = drain_ns
+        self.present = False
+        self.recorded_ns: int | None = None
+        self.held = False
+        """Whether the current sample waits for the recorder."""
+        self.holds = 0
+        """Samples held back so far."""
+        self.last_sent_ns = -1
+        self.timed_out = False
+        """Whether the end gave up waiting for the recorder."""
+        self._drain_since: int | None = None
+
+    def report(self, recorded_ns: int) -> None:
+        """The recorder's progress (its newest sample's stamp, ns; -1 before any)."""
+        if self.recorded_ns is None or recorded_ns > self.recorded_ns:
+            self.recorded_ns = recorded_ns
+
+    def must_hold(self, stamp_ns: int) -> bool:
+        """Whether the sample stamped ``stamp_ns`` must wait for the recorder."""
+        if not self.present:
+            return False
+        return self.recorded_ns is None or stamp_ns - self.recorded_ns > self.lead_ns
+
+    def hold(self, stamp_ns: int) -> bool:
+        """Whether to hold the sample about to go out (else it counts as sent)."""
+        self.held = self.must_hold(stamp_ns)
+        if self.held:
+            self.holds += 1
+        else:
+            self.last_sent_ns = stamp_ns
+        return self.held
+
+    def behind_at_end(self, now_ns: int) -> bool:
+        """At the end (steady clock ``now_ns``): whether to wait on for the recorder."""
+        if not self.present or (self.recorded_ns is not None
+                                and self.recorded_ns >= self.last_sent_ns):
+            return False
+        if self._drain_since is None:
+            self._drain_since = now_ns
+        if now_ns - self._drain_since < self.drain_ns:
+            return True
+        self.timed_out = True
+        return False

@@ -14,13 +14,14 @@ calls it from its timer and subscription and publishes what it says.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import Health
 from cip_ros.core.scenarios import Scenario
 from cip_ros.sim.cycles import CycleCounter
-from cip_ros.sim.pacing import HoldGate, LockstepPacer, TickMeter
+from cip_ros.sim.pacing import HoldGate, LockstepPacer, RecorderGate, TickMeter
 from cip_ros.sim.rig import SimulatedRig
 
 
@@ -38,6 +39,11 @@ class Tick(NamedTuple):
     restart_timer: bool = False
 
 
+MISSED_WARN_FRACTION = 0.05
+"""Real time: the status turns WARN when at least this share of a period's samples got no
+command in time; below it the count is only reported."""
+
+
 class SimSession:
     """A simulated run: the rig, its sample count, and its time mode's rules."""
 
@@ -52,6 +58,8 @@ class SimSession:
         self.ticks = TickMeter(self.dt_ns)
         self.pacer = LockstepPacer(config.sim.resend_timeout_s, config.safety.stall_timeout_s)
         self.gate = HoldGate(config.sim.hold_until_reply)
+        self.recorder = RecorderGate()
+        self.mode = config.mode
         self.started = False
         self.stalled = False
         self.stamp_ns = 0
@@ -64,6 +72,36 @@ class SimSession:
         """Whether the run is over: its samples are out, or the rig has a fault."""
         return self.rig.fault is not None or (
             self.samples >= 0 and self.rig.plant.sample >= self.samples - 1)
+
+    def health(self, finished: bool, dropped_pushes: int
+               ) -> tuple[Health, str, list[tuple[str, Any]]]:
+        """Running, holding or finished; WARN on missed cycles, ERROR on a stall or end stop."""
+        cycles = self.cycles.values()
+        missed, ticks = cycles[2][1], cycles[3][1]
+        mode, rig = self.mode, self.rig
+        level, message = Health.OK, f'{mode}: running'
+        if not self.started:
+            message = (f'{mode}: holding the pendulum until the loop answers'
+                       if self.gate.held else f'{mode}: waiting for the graph')
+        elif finished:
+            message = f'{mode}: finished'
+        if not self.lockstep and ticks and missed >= MISSED_WARN_FRACTION * ticks:
+            level = Health.WARN
+            message = f'realtime: the loop missed {missed} of {ticks} samples in the last period'
+        if self.stalled:
+            level, message = Health.ERROR, f'lockstep: loop stalled at sample {rig.plant.sample}'
+        if rig.end_stop_hits:
+            level = Health.ERROR
+            message = f'cart reached the end stop ({rig.end_stop_hits} samples)'
+        if rig.fault is not None:
+            level, message = Health.ERROR, f'simulation fault: {rig.fault}'
+        return level, message, [
+            ('mode', mode), ('sample', rig.plant.sample), *cycles, *self.ticks.values(),
+            ('resent_samples', self.pacer.resent), ('held_for_recorder', self.recorder.holds),
+            ('held_samples', self.gate.held), ('pulse_timeout_samples', rig.pulses.ramp_samples),
+            ('stalled', self.stalled), ('end_stop_hits', rig.end_stop_hits),
+            ('dropped_pushes', dropped_pushes), ('cart_position_m', rig.state[0]),
+            ('pendulum_angle_rad', rig.state[2]), ('dropped_samples', self.cycles.missed)]
 
     # Lock-step ------------------------------------------------------------------------
     def lockstep_start(self) -> None:

@@ -64,6 +64,26 @@ class SlidingSurfaceDesign:
     sliding_poles: NDArray[np.complex128]
 
 
+#: A pole counts as stable when its real part is below -STABILITY_MARGIN times the largest
+#: pole magnitude (at least 1 1/s): see :func:`is_stable`.
+STABILITY_MARGIN = 1e-9
+
+
+def stability_bound(poles: NDArray[np.complex128]) -> float:
+    """How far left of the imaginary axis every pole must lie (1/s)."""
+    return STABILITY_MARGIN * max(1.0, float(np.max(np.abs(poles))))
+
+
+def is_stable(poles: NDArray[np.complex128]) -> bool:
+    """Whether every pole lies left of ``-stability_bound(poles)`` (False if any is NaN).
+
+    A weight of 0 leaves a mode on the imaginary axis in exact arithmetic, and rounding
+    puts it at +-1e-17: such a pole is not a stable one, whatever its computed sign,
+    while a slow but real mode (1e-6 1/s beside 5 1/s) lies far outside the bound.
+    """
+    return bool(np.max(poles.real) < -stability_bound(poles))
+
+
 def _poles(poles: NDArray[np.complex128]) -> str:
     """Poles for a one-line message, e.g. ``[-4.67+0.02j, 5.6e-20]`` (1/s)."""
     return '[' + ', '.join(f'{complex(p):.3g}'.replace('+0j', '') for p in poles) + ']'
@@ -99,8 +119,9 @@ def design_ilqr(model: PhysicalParameters, tuning: ControllerConfig) -> IlqrDesi
     p = np.asarray(p, dtype=float)
     residual = a_g.T @ p + p @ a_g + q - p @ b_g @ np.linalg.inv(r) @ b_g.T @ p
     poles = np.asarray(poles)
-    if not np.all(np.isfinite(k)) or np.max(poles.real) >= 0.0:
-        raise DesignError(f'LQR design is not stabilizing: closed-loop poles {_poles(poles)}')
+    if not np.all(np.isfinite(k)) or not is_stable(poles):
+        raise DesignError(f'LQR design is not stabilizing: closed-loop poles {_poles(poles)} '
+                          f'(every real part must be below -{stability_bound(poles):.3g} 1/s)')
     return IlqrDesign(a_g, b_g, k, p, poles, float(np.max(np.abs(residual))))
 
 
@@ -120,7 +141,7 @@ def design_sliding_surface(model: PhysicalParameters,
     eig = np.linalg.eigvals(gamma @ a_g)
     # Drop the eigenvalue of the off-surface direction (c is a left null vector).
     sliding = np.delete(eig, int(np.argmin(np.abs(eig))))
-    if np.max(sliding.real) >= 0.0:
+    if not is_stable(sliding):
         raise DesignError(f'sliding dynamics on s = 0 are not stable: poles {_poles(sliding)}')
     _LOG.debug('sliding surface c = %s, residual c A_g - k = %s', c, c_a - lqr.k)
     return SlidingSurfaceDesign(lqr, c, c_b, c_a, c_a - lqr.k, sliding)

@@ -186,9 +186,11 @@ def _graph(rig: ProcessRig, domain: int, log: Path, *params: str,
 def starved(rows: list[TraceRow], start_us: int, end_us: int) -> str | None:
     """Why the host could not keep up, judged by the device (None if it kept up).
 
-    Starved: a second of the window in which fewer than 75 % of the ticks applied a new
-    command, or 50 ticks in a row without one: the host's processes were waiting for the
-    CPU (the machine runs other work), not the loop misbehaving.
+    Starved: a second of the window in which fewer than 85 % of the ticks applied a new
+    command, or 20 ticks in a row without one: the host's processes were waiting for the
+    CPU (the machine runs other work), not the loop misbehaving. The device holds the last
+    step rate meanwhile, so each missed tick adds a sample of delay to the loop, and the
+    swing of the pendulum grows with it.
     """
     window = [r for r in rows if start_us <= r.t_us <= end_us]
     applied = [r.status & Status.COMMAND_APPLIED != 0 for r in window]
@@ -198,7 +200,7 @@ def starved(rows: list[TraceRow], start_us: int, end_us: int) -> str | None:
     for a in applied:
         gap = 0 if a else gap + 1
         longest = max(longest, gap)
-    if worst_share < 0.75 or longest > 50:
+    if worst_share < 0.85 or longest > 20:
         return (f'the host applied {worst_share:.0%} of the ticks in its worst second and '
                 f'missed {longest} in a row: the machine was busy')
     return None
@@ -262,7 +264,10 @@ def test_the_composed_rig_graph_balances_and_records(
         assert applied > 0.5, f'commands applied at {applied:.1%} of the ticks'
         theta = np.array([r.theta_rad for r in window])
         x = np.array([r.x_m for r in window])
-        assert np.abs(theta).max() < 0.3 and np.abs(theta[-1000:]).max() < 0.03
+        swing = [round(float(np.abs(theta[k:k + 1000]).max()), 4)
+                 for k in range(0, len(theta), 1000)]
+        assert np.abs(theta).max() < 0.3 and np.abs(theta[-1000:]).max() < 0.03, \
+            f'|theta| max per second {swing} rad, {applied:.1%} of the ticks applied'
         assert np.abs(x).max() < 0.45  # inside the soft limits
         # The offline loop of the same controller, with the rig's one sample of delay.
         config = from_flat({'controller_type': controller,

@@ -11,7 +11,8 @@
    stepper command received, every reply), CPU cores used by the process during the run.
 3. real time, five processes (as ``ros2 run`` starts them): the same figures, CPU
    summed over the five processes, plus the controller's trips (from its log) and the
-   processes that did not stop within 20 s of SIGINT.
+   processes that did not stop within 20 s of SIGINT (killed) and those that exited non-zero
+   (a node that could not be destroyed within spin.SHUTDOWN_LIMIT_S exits 1).
 Each run uses its own ROS_DOMAIN_ID.
 """
 
@@ -131,10 +132,10 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
             p.wait(timeout=20)
         except subprocess.TimeoutExpired:
             hung += 1
-            print(f'  {Path(p.args[0]).name} did not stop within 20 s of SIGINT; SIGTERM',
+            print(f'  {Path(p.args[0]).name} did not stop within 20 s of SIGINT; SIGKILL',
                   file=sys.stderr)
-            p.terminate()
-            p.wait(timeout=20)
+            p.kill()
+            p.wait()
     text = plant_log.read_text()
     m = re.search(r'(\d+) commands applied, (\d+) missed \((\d+) in their own cycle', text)
     lat = re.search(r'end-to-end latency median ([\d.]+) ms, p99 ([\d.]+) ms', text)
@@ -144,6 +145,7 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
             'latency_median_ms': float(lat.group(1)) if lat else float('nan'),
             'latency_p99_ms': float(lat.group(2)) if lat else float('nan'),
             'cpu_cores': (cpu1 - cpu0) / (t1 - t0), 'hung_on_sigint': hung,
+            'nonzero_exits': sum(1 for p in procs if p.returncode != 0),
             'controller_trips': (logdir / 'controller.log').read_text().count('tripped:')}
 
 

@@ -388,6 +388,51 @@ def test_signals_stop_cleanly_and_keep_the_bag(tmp_path: Path, gaps: list[float]
     assert load_run(bag).series('ground_truth/state').count > 100
 
 
+HANGING_EXECUTABLE = textwrap.dedent("""
+    import sys, time
+    from rclpy.node import Node
+    import cip_ros.nodes.spin as spin
+
+    spin.SHUTDOWN_LIMIT_S = 1.0
+
+    class Hangs(Node):
+        def __init__(self):
+            super().__init__('hangs')
+            self.create_timer(0.05, lambda: print('spinning', flush=True))
+
+        def destroy_node(self):
+            print('destroying', flush=True)
+            time.sleep(3600)  # as a participant that deadlocks in Fast DDS
+
+    sys.exit(spin.spin_nodes([Hangs], ['hangs'], fresh_process=True))
+""")
+
+
+def test_an_executable_whose_nodes_hang_while_destroyed_ends_after_the_limit() -> None:
+    """A stop request, then a destroy_node that never returns: exit 1 with the tracebacks.
+
+    Without the limit the process would need SIGKILL (SIGINT and SIGTERM only ask).
+    """
+    proc = subprocess.Popen([sys.executable, '-c', HANGING_EXECUTABLE],
+                            env=ros_env(private_domain_id()), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and proc.stdout.readline().strip() != 'spinning':
+        pass
+    proc.send_signal(signal.SIGINT)
+    start = time.monotonic()
+    try:
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    elapsed = time.monotonic() - start
+    assert proc.returncode == 1, err[-2000:]
+    assert 'destroying' in out
+    assert 1.0 <= elapsed < 20.0
+    assert 'Timeout (0:00:01)!' in err and 'in destroy_node' in err, err[-2000:]
+
+
 @pytest.mark.parametrize('value', ['-5', 'nan', 'inf', '1e12', '0'])
 def test_offline_durations_are_checked_before_running(value: str) -> None:
     out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.simulate', '--duration', value],

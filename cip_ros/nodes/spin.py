@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 import contextlib
+import faulthandler
 import gc
 import os
 from pathlib import Path
@@ -38,6 +39,18 @@ SPIN_WAIT_S = 0.1
 
 With a timeout, the EventsExecutor sleeps; its ``spin()`` and an untimed
 ``spin_until_future_complete`` poll and keep a quarter of a core busy on an idle node."""
+
+SHUTDOWN_LIMIT_S = 10.0
+"""How long an executable's nodes may take to be destroyed after the loop stopped (s).
+
+Fast DDS can deadlock while a participant is destroyed as its peers leave (a loop process
+stopped together with the others): the main thread spins in
+``DomainParticipant::set_listener`` (eProsima/Fast-DDS#6513), holding the interpreter
+lock, on a discovery callback that waits for a lock. No signal ends such a process but
+SIGKILL. Past the limit, faulthandler (its own thread, no interpreter lock needed) prints
+every thread's traceback and ends the process with exit code 1. Bags are closed well
+within it.
+"""
 
 EXIT_OK, EXIT_CONFIG, EXIT_RUN_FAILED = 0, 1, 2
 """Exit codes: a clean stop; a node could not start (bad parameter or file); the run
@@ -151,12 +164,12 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
             print(f'[FATAL] cannot start: {str(err).splitlines()[0]}', file=sys.stderr)
             return EXIT_CONFIG
         log_at(rclpy.logging.get_logger('cip_ros.transport'), level, transport)
-        return _spin(factories, until, stop)
+        return _spin(factories, until, stop, SHUTDOWN_LIMIT_S if fresh_process else None)
 
 
 def _spin(factories: Sequence[Callable[[], Node]],
           until: Callable[[Sequence[Node]], Future[bool] | None] | None,
-          stop: StopRequest) -> int:
+          stop: StopRequest, shutdown_limit_s: float | None) -> int:
     nodes: list[Node] = []
     code = EXIT_OK
     try:
@@ -182,8 +195,14 @@ def _spin(factories: Sequence[Callable[[], Node]],
         print(f'[FATAL] {err}', file=sys.stderr)
         code = EXIT_CONFIG
     finally:
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        if shutdown_limit_s is not None:  # an executable's own process: see SHUTDOWN_LIMIT_S
+            faulthandler.dump_traceback_later(shutdown_limit_s, exit=True)
+        try:
+            for node in nodes:
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            if shutdown_limit_s is not None:
+                faulthandler.cancel_dump_traceback_later()
         gc.unfreeze()
     return code

@@ -433,6 +433,25 @@ def test_an_executable_whose_nodes_hang_while_destroyed_ends_after_the_limit() -
     assert 'Timeout (0:00:01)!' in err and 'in destroy_node' in err, err[-2000:]
 
 
+def test_experiment_runs_with_options_only_and_names_an_unknown_experiment() -> None:
+    """No experiment named is the default (table2), with or without options; a typo is named.
+
+    Python 3.11's argparse refuses a left-out '*' positional that has choices.
+    """
+    from cip_ros.tools.experiment import main
+    with pytest.raises(SystemExit) as caught:
+        main(['tabel2'])
+    assert caught.value.code == 2
+    out = subprocess.run([str(BIN / 'experiment'), '--out', '/nonexistent/never_written',
+                          '--duration', '0'], capture_output=True, text=True, timeout=60,
+                         env=ros_env(private_domain_id()))
+    assert out.returncode == 2 and 'invalid choice' not in out.stderr, out.stderr
+    assert '--duration' in out.stderr
+    out = subprocess.run([str(BIN / 'experiment'), 'tabel2'], capture_output=True, text=True,
+                         timeout=60, env=ros_env(private_domain_id()))
+    assert out.returncode == 2 and "invalid choice: 'tabel2'" in out.stderr, out.stderr
+
+
 @pytest.mark.parametrize('value', ['-5', 'nan', 'inf', '1e12', '0'])
 def test_offline_durations_are_checked_before_running(value: str) -> None:
     out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.simulate', '--duration', value],

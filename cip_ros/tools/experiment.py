@@ -316,13 +316,18 @@ def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[R
                   f'![control input](figures/{name}/control_input.png)', '']
     lines += ['## Loop health (from the bags)', '',
               '| run | samples | dropped | commands missing | command rate (1/s, stamp time) '
-              '| wall-clock rate (1/s) | run wall time (s) |',
+              '| run wall time (s) | simulated / wall time |',
               '|---|---:|---:|---:|---:|---:|---:|']
     for label, a in analyses.items():
         missing = sum(c.missing for c in a.completeness)
+        # In lock-step the bag's log time is simulated time: the speed comes from the
+        # run's wall time, measured by this process.
+        rate = a.command_rate_median_hz
+        speed = a.encoder_samples / rate / walls[label] if rate > 0 and walls[label] > 0 \
+            else math.nan
         lines.append(f'| {label} | {a.encoder_samples} | {a.dropped_samples} | {missing} | '
-                     f'{a.command_rate_median_hz:.1f} | {a.command_rate_wall_hz:.1f} | '
-                     f'{walls[label]:.1f} |')
+                     f'{a.command_rate_median_hz:.1f} | {walls[label]:.1f} | '
+                     f'{_cell(speed, 1)} |')
     lines += ['', '## Where the simulation differs from the paper', '',
               "- The paper's rig carries nuts on the pendulum tip as an unknown disturbance "
               'and has friction, belt compliance, encoder noise and stepper resonances. The '
@@ -346,8 +351,10 @@ def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[R
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``experiment``."""
     parser = argparse.ArgumentParser(prog='experiment', description=__doc__.splitlines()[0])
-    parser.add_argument('experiments', nargs='*', default=['table2'],
-                        choices=[*ORDER, 'all'], help='which (default: table2)')
+    # The choices are checked below: argparse of Python < 3.12 refuses a '*' positional
+    # with choices when it is left out (python/cpython#92445, #53834).
+    parser.add_argument('experiments', nargs='*', metavar='{' + ','.join([*ORDER, 'all']) + '}',
+                        help='which (default: table2)')
     parser.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
     parser.add_argument('--out', default='reports/latest', help='report directory')
     parser.add_argument('--params', help='ROS parameters file (default: config/cip_ros.yaml)')
@@ -367,8 +374,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run, record, analyse, report."""
-    args = build_parser().parse_args(argv)
-    names = list(ORDER) if 'all' in args.experiments else list(dict.fromkeys(args.experiments))
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    unknown = [e for e in args.experiments if e not in (*ORDER, 'all')]
+    if unknown:
+        parser.error(f'argument experiments: invalid choice: {unknown[0]!r} (choose from '
+                     f'{", ".join(repr(c) for c in (*ORDER, "all"))})')
+    chosen = args.experiments or ['table2']
+    names = list(ORDER) if 'all' in chosen else list(dict.fromkeys(chosen))
     params_file = Path(args.params) if args.params else config_dir() / 'cip_ros.yaml'
     out = Path(args.out)
     try:

@@ -2,12 +2,17 @@
 
 For each duration a bag is built once (a damped oscillation with a disturbance step);
 each run of the analysis is then a fresh process, which prints its wall time and its
-peak resident memory (``ru_maxrss``, interpreter and imports included). The script
-prints per duration the median time, the median peak RSS and the time per second of
-run, then the slope between the shortest and the longest run.
+peak resident memory (``VmHWM``, interpreter and imports included; see ``CHILD`` for why
+not ``ru_maxrss``). The script prints per duration the median time, the median peak RSS
+and the time per second of run, then a straight line fitted to the times (a fixed
+start-up cost and a cost per second of run) and the cost per second of run between
+consecutive durations.
 
-Targets: the longest run (1600 s) in <= 8 s with a peak RSS <= 500 MB; time per second
-of run flat (within 20 %) from the shortest to the longest. Usage::
+Targets: the longest run (1600 s) in <= 8 s, a peak RSS <= 500 MB at every duration; the
+cost per second of run flat (within 20 %) from the shortest to the longest. With three
+durations or more that is the cost between consecutive durations, which a fixed start-up
+cost does not bend but any growth faster than linear does; with two, the time per second
+of run itself. Usage::
 
     .venv/bin/python benchmarks/bench_analysis.py [--durations 100 400 1600]
         [--repeat 3] [--storage mcap|sqlite3] [--compression none|zstd] [--keep DIR]
@@ -27,6 +32,7 @@ import tempfile
 import time
 
 import numpy as np
+from numpy.typing import NDArray
 
 from cip_ros.analysis.synthetic import LoopSignals, write_loop_bag
 
@@ -35,15 +41,23 @@ TARGET_RSS_MB = 500.0
 TARGET_FLATNESS = 0.20
 
 CHILD = """
-import json, resource, sys, time
+import json, sys, time
 from cip_ros.analysis import analyze_run, load_run
 start, cpu = time.perf_counter(), time.process_time()
 run = load_run(sys.argv[1])
 analysis = analyze_run(run)
 wall, cpu = time.perf_counter() - start, time.process_time() - cpu
-rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-print(json.dumps({'wall_s': wall, 'cpu_s': cpu, 'rss_mb': rss_mb, 'reader': run.reader,
-                  'iae_x': analysis.metrics.iae_x}))
+with open('/proc/self/status') as status:
+    hwm_kb = next(int(line.split()[1]) for line in status if line.startswith('VmHWM:'))
+print(json.dumps({'wall_s': wall, 'cpu_s': cpu, 'rss_mb': hwm_kb / 1024.0,
+                  'reader': run.reader, 'iae_x': analysis.metrics.iae_x}))
+"""
+"""One analysis; its peak RSS is VmHWM, the high-water mark of this program's own memory.
+
+Not ``ru_maxrss``: subprocess starts the child with vfork, and at exec Linux records the
+high-water mark of the memory the child leaves, which under vfork is the parent's. The
+child's ``ru_maxrss`` is therefore at least the parent's peak RSS, here that of building
+the longest bag so far (700 MB for the 1600 s one).
 """
 
 
@@ -109,20 +123,40 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _verdict(rows: list[tuple[float, float, float, float]]) -> int:
-    (d0, w0, _, c0), (d1, w1, r1, c1) = rows[0], rows[-1]
-    per_s = [w / d for d, w, _, _ in rows]
-    cpu_per_s = [c / d for d, _, _, c in rows]
-    flatness = max(per_s) / min(per_s) - 1.0
-    cpu_flatness = max(cpu_per_s) / min(cpu_per_s) - 1.0
-    slope = (w1 - w0) / (d1 - d0) if d1 > d0 else float('nan')
-    cpu_slope = (c1 - c0) / (d1 - d0) if d1 > d0 else float('nan')
-    ok = w1 <= TARGET_LONGEST_S and r1 <= TARGET_RSS_MB and flatness <= TARGET_FLATNESS
-    print(f'slope {slope * 1e3:.2f} ms (CPU {cpu_slope * 1e3:.2f} ms) per s of run between '
-          f'{d0:.0f} s and {d1:.0f} s; time per s of run varies by {flatness * 100:.0f} % '
-          f'(CPU {cpu_flatness * 100:.0f} %; target <= {TARGET_FLATNESS * 100:.0f} %); '
-          f'longest {w1:.2f} s (target <= {TARGET_LONGEST_S:.0f} s), peak RSS {r1:.0f} MB '
-          f'(target <= {TARGET_RSS_MB:.0f} MB): {"ok" if ok else "MISSED"}')
+    rows = sorted(rows)
+    durations = np.array([r[0] for r in rows])
+    walls, rss, cpus = (np.array([r[i] for r in rows]) for i in (1, 2, 3))
+    raw = _spread(walls / durations)
+    if len(rows) >= 2 and durations[-1] > durations[0]:
+        slope, fixed = np.polyfit(durations, walls, 1)
+        cpu_slope, cpu_fixed = np.polyfit(durations, cpus, 1)
+        print(f'fitted: {fixed:.3f} s (CPU {cpu_fixed:.3f} s) fixed + {slope * 1e3:.2f} ms '
+              f'(CPU {cpu_slope * 1e3:.2f} ms) per s of run')
+    print(f'time per s of run, fixed cost included, varies by {raw * 100:.0f} % (CPU '
+          f'{_spread(cpus / durations) * 100:.0f} %)')
+    if len(rows) >= 3:
+        marginal = np.diff(walls) / np.diff(durations)
+        cpu_marginal = np.diff(cpus) / np.diff(durations)
+        flatness = _spread(marginal)
+        spans = ', '.join(f'{m * 1e3:.2f} ms ({a:.0f}-{b:.0f} s)' for m, a, b in
+                          zip(marginal, durations[:-1], durations[1:], strict=True))
+        print(f'time per s of run between consecutive durations: {spans}; varies by '
+              f'{flatness * 100:.0f} % (CPU {_spread(cpu_marginal) * 100:.0f} %; target <= '
+              f'{TARGET_FLATNESS * 100:.0f} %)')
+    else:
+        flatness = raw
+    ok = walls[-1] <= TARGET_LONGEST_S and rss.max() <= TARGET_RSS_MB \
+        and flatness <= TARGET_FLATNESS
+    print(f'longest {walls[-1]:.2f} s (target <= {TARGET_LONGEST_S:.0f} s), peak RSS '
+          f'{rss.min():.0f} to {rss.max():.0f} MB (target <= {TARGET_RSS_MB:.0f} MB): '
+          f'{"ok" if ok else "MISSED"}')
     return 0 if ok else 1
+
+
+def _spread(values: NDArray[np.float64]) -> float:
+    """Largest over smallest, minus 1; inf if a value is not positive."""
+    low = float(values.min())
+    return float(values.max()) / low - 1.0 if low > 0.0 else float('inf')
 
 
 def _size_mb(bag: Path) -> float:

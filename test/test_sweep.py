@@ -9,6 +9,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import multiprocessing
+import os
 from pathlib import Path
 import sys
 
@@ -21,7 +23,7 @@ from cip_ros.core.errors import ConfigError
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
 from cip_ros.studies import engine as engine_module
-from cip_ros.studies.engine import Engine, run_one, RunSpec
+from cip_ros.studies.engine import Engine, run_one, RunSpec, WORKER_ENVIRON
 from cip_ros.studies.grid import expand, parse_axis, parse_sampled
 from cip_ros.tools import sweep
 
@@ -102,6 +104,24 @@ def test_every_core_and_one_process_give_the_same_rows(stabilization: Scenario) 
     with Engine(1) as one, Engine(2) as two:
         # As JSON: NaN (no window) compares equal to itself there, and floats keep all digits.
         assert json.dumps(one.map(specs)) == json.dumps(two.map(specs))
+
+
+@pytest.mark.skipif(not Path('/proc/self/task').is_dir(), reason='needs /proc')
+def test_the_pools_processes_start_with_one_blas_thread(stabilization: Scenario) -> None:
+    specs = [RunSpec(Config(), stabilization, (('alpha', a),), duration_s=SHORT)
+             for a in (0.3, 0.9)]
+    before = {name: os.environ.get(name) for name in WORKER_ENVIRON}
+    with Engine(2) as engine:
+        engine.map(specs)
+        workers = multiprocessing.active_children()
+        assert len(workers) == 2
+        for worker in workers:
+            environ = Path(f'/proc/{worker.pid}/environ').read_bytes().split(b'\0')
+            assert b'OPENBLAS_NUM_THREADS=1' in environ
+            # numpy and scipy are loaded and have made the designs' calls: an OpenBLAS
+            # without the limit would have started a thread per further core by now.
+            assert len(os.listdir(f'/proc/{worker.pid}/task')) == 1
+    assert {name: os.environ.get(name) for name in WORKER_ENVIRON} == before
 
 
 def test_sweep_writes_the_table_and_figures(tmp_path: Path) -> None:

@@ -5,14 +5,20 @@ overrides, scenario, initial state, sensors, duration); :func:`run_one` runs it 
 its indices as a flat row. :class:`Engine` maps specs to rows in order: in this process
 (one worker), on a process pool of every core, or on a Dask distributed cluster
 (``scheduler``). The runs are deterministic, so the three give the same rows.
+
+Each process of the pool runs one run at a time on one core: it starts as a fresh
+interpreter (``spawn``) with :data:`WORKER_ENVIRON` in its environment, so that the
+OpenBLAS libraries bundled with numpy and scipy keep to one thread there.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import as_completed, Future, ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -37,6 +43,17 @@ without one); balanced: 1.0 if the run neither fell nor failed; error: '' or why
 """
 Row = dict[str, Any]
 Progress = Callable[[int, int], None]
+WORKER_ENVIRON = {'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1', 'MKL_NUM_THREADS': '1'}
+"""Environment the pool's processes start with: one BLAS (and OpenMP) thread each.
+
+numpy's and scipy's wheels each bundle an OpenBLAS that starts a thread per core and keeps
+those threads spinning for a while after a call; every run makes such calls (the LQR and
+Kalman designs), so without a limit each process of the pool keeps two cores busy and N
+processes contend for N cores. OpenBLAS reads the limit once, when it is loaded: it has to
+be in a process's environment before numpy is imported, which is why the pool starts its
+processes with ``spawn`` (a forked process would inherit the parent's OpenBLAS threads).
+Dask's nanny sets the same variables for its workers (``distributed.nanny.pre-spawn-environ``).
+"""
 
 
 @dataclass(frozen=True)
@@ -200,11 +217,28 @@ class Engine:
                 yield index, run_one(spec)
         else:
             if self._pool is None:
-                self._pool = ProcessPoolExecutor(self.workers)
-            futures: dict[Future[Row], int] = {
-                self._pool.submit(run_one, spec): i for i, spec in enumerate(specs)}
+                self._pool = ProcessPoolExecutor(
+                    self.workers, mp_context=multiprocessing.get_context('spawn'))
+            with _worker_environ():  # a spawning pool starts its processes in submit()
+                futures: dict[Future[Row], int] = {
+                    self._pool.submit(run_one, spec): i for i, spec in enumerate(specs)}
             for future in as_completed(futures):
                 yield futures[future], future.result()
+
+
+@contextmanager
+def _worker_environ() -> Iterator[None]:
+    """WORKER_ENVIRON set in this process's environment, the previous values restored after."""
+    saved = {name: os.environ.get(name) for name in WORKER_ENVIRON}
+    os.environ.update(WORKER_ENVIRON)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def _dask_client(address: str) -> Any:

@@ -232,6 +232,20 @@ def test_streaming_equals_the_whole_array_reference(scrambled: dict[str, Path], 
     assert got.end_to_end is not None and got.end_to_end.topic == '/cip/stepper/command'
 
 
+@pytest.mark.parametrize('key', ['mcap', 'sqlite3'])
+def test_the_indices_do_not_depend_on_how_the_bag_is_sliced(scrambled: dict[str, Path],
+                                                            key: str) -> None:
+    """The same bag read in slices of 20 kB, 40 kB, 333 kB and whole: the same floats.
+
+    A recorder closes its chunks when its timer says, so two recordings of the same
+    lock-step run differ in where chunks begin; their indices must not.
+    """
+    path = scrambled[key]
+    runs = [analyze_run(load_run(path, batch_bytes=size)).metrics
+            for size in (20_000, 40_000, 333_333, 1 << 30)]
+    assert all(m == runs[0] for m in runs[1:]), [m.iae_x for m in runs]
+
+
 def test_stamps_later_than_the_holdback_are_read_again_in_one_piece(
         scrambled: dict[str, Path], caplog: pytest.LogCaptureFixture) -> None:
     path = scrambled['late']

@@ -31,6 +31,10 @@ TOLERANCE_S = 1e-9
 """Window edges are widened by this much (as in ``compute_metrics``)."""
 
 
+SUM_BLOCK = 4096
+"""Trapezoid terms summed at a time (numpy's pairwise sum) before they join the total."""
+
+
 class GrowableArray:
     """An append-only numpy array (capacity doubles)."""
 
@@ -199,6 +203,7 @@ class MetricsAccumulator:
         self._count = 0
         self._previous: NDArray[np.float64] | None = None  # t, |ex|, |eth|, |u| of the last
         self._sums = np.zeros(3)
+        self._pending = np.zeros((0, 3))  # trapezoid terms not yet in a full block
         self._peaks = np.zeros(2)
         self._finite = [True, True, True]
         self._settling = (_Settling(x_band_m), _Settling(theta_band_rad))
@@ -265,8 +270,14 @@ class MetricsAccumulator:
         rows = current if self._previous is None else np.vstack([self._previous, current])
         if rows.shape[0] > 1:
             d = rows[1:, 0] - rows[:-1, 0]
-            self._sums += [float(np.sum(d * (rows[1:, k] + rows[:-1, k]) / 2.0))
-                           for k in (1, 2, 3)]
+            terms = d[:, None] * (rows[1:, 1:] + rows[:-1, 1:]) / 2.0
+            pending = np.vstack([self._pending, terms])
+            # Summed in blocks of SUM_BLOCK terms counted from the window's start, so the
+            # floats do not depend on where the bag's slices begin and end.
+            full = pending.shape[0] - pending.shape[0] % SUM_BLOCK
+            for start in range(0, full, SUM_BLOCK):
+                self._sums += pending[start:start + SUM_BLOCK].sum(axis=0)
+            self._pending = pending[full:]
         self._previous = current[-1:]
         self._peaks = np.maximum(self._peaks, [current[:, 1].max(), current[:, 2].max()])
         self._settling[0].add(t, ex)
@@ -301,9 +312,10 @@ class MetricsAccumulator:
                 raise ConfigError(msg)
         assert clock.lo is not None and clock.hi is not None and self.t0 is not None
         steady = self._tail[self._tail[:, 0] >= clock.hi - self.steady_window_s]
+        sums = self._sums + self._pending.sum(axis=0)
         return Metrics(
-            start_s=clock.lo, end_s=clock.hi, iae_x=float(self._sums[0]),
-            iae_theta=float(self._sums[1]), iac=float(self._sums[2]),
+            start_s=clock.lo, end_s=clock.hi, iae_x=float(sums[0]),
+            iae_theta=float(sums[1]), iac=float(sums[2]),
             peak_cart_m=float(self._peaks[0]), peak_angle_rad=float(self._peaks[1]),
             settling_time_x_s=self._settling[0].result(self.t0),
             settling_time_theta_s=self._settling[1].result(self.t0),

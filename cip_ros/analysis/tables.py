@@ -17,14 +17,14 @@ Cell = Callable[[RunAnalysis], object]
 """A table cell of one run."""
 
 
-def format_number(value: float | int | None, digits: int = 4) -> str:
-    """A number for the table: ``n/a`` for None and NaN, ``not settled`` for +inf."""
+def format_number(value: float | int | None, digits: int = 4, missing: str = 'n/a') -> str:
+    """A number for a table: ``missing`` for None and NaN, ``not settled`` for +inf."""
     if value is None:
-        return 'n/a'
+        return missing
     if isinstance(value, int):
         return str(value)
     if math.isnan(value):
-        return 'n/a'
+        return missing
     if math.isinf(value):
         return 'not settled' if value > 0 else '-inf'
     return f'{value:.{digits}g}' if abs(value) >= 1e4 or (value and abs(value) < 1e-3) \

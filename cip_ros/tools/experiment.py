@@ -38,6 +38,7 @@ from rclpy.clock_type import ClockType
 from rclpy.node import Node
 
 from cip_ros.analysis import analyze_run, load_run, plot_runs, RunAnalysis, RunData, to_csv
+from cip_ros.analysis.tables import format_number
 from cip_ros.core.config import load_config
 from cip_ros.core.errors import CipError
 from cip_ros.core.paper import paper_row
@@ -206,11 +207,7 @@ def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
 
 
 def _cell(value: float | None, digits: int = 4) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return '-'
-    if math.isinf(value):
-        return 'not settled'
-    return f'{value:.{digits}f}'
+    return format_number(value, digits, missing='-')
 
 
 def _paper(spec: RunSpec) -> dict[str, float]:

@@ -525,7 +525,9 @@ class Host:
             sent = self.link.send(p.Command(0, rate(message),
                                             p.wrap_u32(message.t_us + timeout_us), message.seq))
             self.answered[sent.seq] = message.t_us
-        raise AssertionError('drive did not finish')
+        last = states[-1] if states else None
+        raise AssertionError(f'drive did not finish in {limit_s:g} s: {len(states)} STATEs, '
+                             f'the last {last}')
 
     def latencies_us(self, states: list[p.State]) -> list[int]:
         """Sample latch -> COMMAND arrival, per spec section 7.6 (device clock)."""

@@ -279,6 +279,23 @@ def _with_rig_like(specs: Sequence[RunSpec], done: Mapping[str, object]) -> list
     return [s for spec in specs for s in (spec, spec.rig_like()) if s.label in done]
 
 
+def _loop_health(analyses: dict[str, RunAnalysis], walls: dict[str, float]) -> list[str]:
+    """The loop-health table: samples, drops, missing commands, rates, wall time, speed."""
+    lines = ['| run | samples | dropped | commands missing | command rate (1/s, stamp time) '
+             '| run wall time (s) | simulated / wall time |',
+             '|---|---:|---:|---:|---:|---:|---:|']
+    for label, a in analyses.items():
+        missing = sum(c.missing for c in a.completeness)
+        # In lock-step the bag's log time is simulated time: the speed comes from the
+        # run's wall time, measured by this process.
+        rate = a.command_rate_median_hz
+        speed = a.encoder_samples / rate / walls[label] if rate > 0 and walls[label] > 0 \
+            else math.nan
+        lines.append(f'| {label} | {a.encoder_samples} | {a.dropped_samples} | {missing} | '
+                     f'{rate:.1f} | {walls[label]:.1f} | {_cell(speed, 1)} |')
+    return lines
+
+
 def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[RunSpec, ...]],
                  analyses: dict[str, RunAnalysis], runs: dict[str, RunData],
                  ideal: dict[str, dict[str, float]], walls: dict[str, float], mode: str,
@@ -311,20 +328,7 @@ def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[R
         lines += [f'![cart position](figures/{name}/cart_position.png)', '',
                   f'![pendulum angle](figures/{name}/pendulum_angle.png)', '',
                   f'![control input](figures/{name}/control_input.png)', '']
-    lines += ['## Loop health (from the bags)', '',
-              '| run | samples | dropped | commands missing | command rate (1/s, stamp time) '
-              '| run wall time (s) | simulated / wall time |',
-              '|---|---:|---:|---:|---:|---:|---:|']
-    for label, a in analyses.items():
-        missing = sum(c.missing for c in a.completeness)
-        # In lock-step the bag's log time is simulated time: the speed comes from the
-        # run's wall time, measured by this process.
-        rate = a.command_rate_median_hz
-        speed = a.encoder_samples / rate / walls[label] if rate > 0 and walls[label] > 0 \
-            else math.nan
-        lines.append(f'| {label} | {a.encoder_samples} | {a.dropped_samples} | {missing} | '
-                     f'{a.command_rate_median_hz:.1f} | {walls[label]:.1f} | '
-                     f'{_cell(speed, 1)} |')
+    lines += ['## Loop health (from the bags)', '', *_loop_health(analyses, walls)]
     lines += ['', '## Where the simulation differs from the paper', '',
               "- The paper's rig carries nuts on the pendulum tip as an unknown disturbance "
               'and has friction, belt compliance, encoder noise and stepper resonances. The '

@@ -20,7 +20,7 @@ import pytest
 
 from cip_ros.device import codec
 from cip_ros.device import protocol as p
-from cip_ros.device.clock import DeviceClock
+from cip_ros.device.clock import DeviceClock, MAX_DRIFT_PPM
 from cip_ros.device.errors import LinkError
 from cip_ros.device.link import Item, LinkEvent, SerialLink
 from cip_ros.device.sequence import SequenceTracker, Unwrapper
@@ -95,6 +95,33 @@ def _synthetic(clock: DeviceClock, *, seconds: float, offset_ns: int, drift_ppm:
                 + down_min_us + rng.exponential(60.0)
             clock.add_host_to_device(int(sent), p.wrap_u32(int(arrival_us)))
     return true_host_ns
+
+
+def test_a_late_first_block_does_not_tilt_the_early_mapping() -> None:
+    """The first 30 STATEs are read 100 ms late, in one burst (a backlog at start-up).
+
+    Their block's minimum lies 100 ms above the offset and the next block's does not: a
+    line through the two would have a slope of -3 ms per ms, and stamps mapped by it would
+    fall ever further into the past. A crystal drifts by ppm: the slope is bounded by
+    MAX_DRIFT_PPM, and every STATE after the burst maps within 1 ms of its true time.
+    """
+    clock = DeviceClock()
+    start = 5 * clock.block_us - 30_000  # the burst fills the first block exactly
+    offset_ns = 7_000_000_000
+
+    def true_host_ns(x_us: int) -> int:
+        return offset_ns + 1000 * (x_us - start)
+
+    burst_rx = true_host_ns(start + 29_000) + 100_000_000
+    errors = []
+    for k in range(1500):
+        x = start + 1000 * k
+        rx = burst_rx + 1000 * k if k < 30 else true_host_ns(x) + 150_000
+        clock.add_device_to_host(p.wrap_u32(x), rx)
+        if k >= 30:
+            errors.append(clock.to_host_ns(p.wrap_u32(x)) - true_host_ns(x))
+    assert max(abs(e) for e in errors) < 1_000_000, (min(errors), max(errors))
+    assert abs(clock.estimate().drift_ppm) <= MAX_DRIFT_PPM
 
 
 @pytest.mark.parametrize('drift_ppm', [-80.0, 0.0, 35.0])

@@ -35,6 +35,14 @@ from cip_ros.device.sequence import Unwrapper
 OUTLIER_FLOOR_NS = 20_000.0
 """Blocks within this of the line's median residual always count in the fit (ns)."""
 
+MAX_DRIFT_PPM = 20_000.0
+"""The largest drift a fit may give (ppm): 2 %, beyond a crystal (100 ppm) and an MCU's
+internal RC oscillator (1 %). Two or three blocks at start-up, one of them delayed as a
+whole (a backlog read late), would otherwise give a line of any slope."""
+
+DELAYED_BLOCK_NS = 1_000_000.0
+"""A block this far above the lowest under a bounded slope was delayed as a whole (ns)."""
+
 
 class ClockEstimate(NamedTuple):
     """The current mapping, for diagnostics."""
@@ -155,6 +163,8 @@ class DeviceClock:
             icpt = centre
             if len(keep) >= 2:
                 slope, icpt = _line([x for x, _ in keep], [y for _, y in keep])
+            if abs(slope) > MAX_DRIFT_PPM / 1000.0:
+                slope, icpt = _bounded_fit(xs, ys, slope)
             y0 += icpt
         low = -math.inf
         for b in blocks:
@@ -192,6 +202,30 @@ class DeviceClock:
         # offset grows by `slope` ns per us of device time: slope / 1000 = ppm / 1e6
         fitted = len(self._blocks) - 1 if len(self._blocks) > 2 else len(self._blocks)
         return ClockEstimate(offset, slope * 1000.0, half, fitted)
+
+
+def _bounded_fit(xs: list[float], ys: list[float], slope: float) -> tuple[float, float]:
+    """A line of at most MAX_DRIFT_PPM through blocks that a slope beyond it came from.
+
+    No clock drifts so: some block was delayed as a whole (a backlog read late), and with
+    few blocks the robust fit cannot outvote it. Every block is an upper bound of the
+    offset, so under the bounded slope the lowest residual is the least delayed block;
+    blocks more than DELAYED_BLOCK_NS above it are left out and the line is fitted again.
+    """
+    bound = MAX_DRIFT_PPM / 1000.0  # ns per us
+    slope = math.copysign(bound, slope)
+    residuals = [y - slope * x for x, y in zip(xs, ys, strict=True)]
+    lowest = min(residuals)
+    keep = [(x, y) for x, y, r in zip(xs, ys, residuals, strict=True)
+            if r <= lowest + DELAYED_BLOCK_NS]
+    if len(keep) < 2:
+        x, y = keep[0]
+        return 0.0, y  # one block: no drift to be seen
+    slope, icpt = _line([x for x, _ in keep], [y for _, y in keep])
+    if abs(slope) > bound:
+        slope = math.copysign(bound, slope)
+        icpt = min(y - slope * x for x, y in keep)
+    return slope, icpt
 
 
 def _median(values: list[float]) -> float:

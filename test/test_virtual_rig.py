@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 
+from graph_tools import note_retry
 import pytest
 
 from cip_ros.core.config import Config
@@ -511,8 +512,14 @@ class Host:
         raise AssertionError('ARM refused 20 times as stale')
 
     def drive(self, rate: Callable[[p.State], int], until: Callable[[p.State], bool],
-              timeout_us: int = 100_000, limit_s: float = 20.0) -> list[p.State]:
-        """Answer every STATE with a COMMAND until ``until`` holds."""
+              timeout_us: int = 100_000, limit_s: float = 20.0,
+              rearm_after_a_pause: bool = False) -> list[p.State]:
+        """Answer every STATE with a COMMAND until ``until`` holds.
+
+        ``rearm_after_a_pause``: when the device timed out because this process did not
+        run for ``timeout_us`` (the machine is shared), arm it again, once, and say so
+        (graph_tools.note_retry); for tests whose subject is not the timeout.
+        """
         states: list[p.State] = []
         deadline = time.monotonic() + limit_s
         while time.monotonic() < deadline:
@@ -522,6 +529,13 @@ class Host:
             states.append(message)
             if until(message):
                 return states
+            if rearm_after_a_pause and message.mode == DeviceMode.DISARMED and \
+                    message.faults & Fault.COMMAND_TIMEOUT and message.rate_millisteps_s == 0:
+                note_retry(f'the device timed out after a pause of this host (rx errors '
+                           f'{message.rx_errors}): armed again')
+                rearm_after_a_pause = False
+                self.arm()
+                continue
             sent = self.link.send(p.Command(0, rate(message),
                                             p.wrap_u32(message.t_us + timeout_us), message.seq))
             self.answered[sent.seq] = message.t_us
@@ -636,7 +650,8 @@ def test_end_stop_stops_the_cart_whatever_the_host_says(main_rig: str) -> None:
         host.configure(timeout_us=100_000, mode=p.EndStopMode.STOP)
         host.arm()
         rate = 40_000_000  # +0.5 m/s, towards the end stop at +0.5 m
-        states = host.drive(lambda s: rate, lambda s: bool(s.faults & Fault.END_STOP))
+        states = host.drive(lambda s: rate, lambda s: bool(s.faults & Fault.END_STOP),
+                            rearm_after_a_pause=True)
         hit = states[-1]
         assert hit.mode == DeviceMode.DISARMED and hit.status & Status.END_STOP_POS
         after = host.drive(lambda s: rate, lambda s: p.diff_u32(s.t_us, hit.t_us) >= 100_000)

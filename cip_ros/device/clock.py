@@ -8,7 +8,8 @@ device time, and each time a block completes a straight line is fitted through t
 minima of the last ``window_blocks`` completed blocks: a Theil-Sen line first (the
 median of the pairwise slopes, robust to blocks that a stall delayed as a whole),
 then least squares over the blocks at most ``3 x 1.4826 x MAD`` (at least
-``OUTLIER_FLOOR_NS``) above its median residual. The slope is the drift of the
+``OUTLIER_FLOOR_NS``) above its median residual, and a slope beyond
+``MAX_DRIFT_PPM`` is bounded (:func:`_bounded_fit`). The slope is the drift of the
 device's crystal against the host clock, the line's value at a device time the
 offset then. A block's minimum is final when the block ends, so the fit is refreshed
 once per block and costs nothing between.

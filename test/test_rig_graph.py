@@ -24,7 +24,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 import math
-import os
 from pathlib import Path
 import signal
 import subprocess
@@ -62,6 +61,7 @@ from cip_ros.core.scenarios import get_scenario
 from cip_ros.device.checks import device_limits
 from cip_ros.device.protocol import DeviceMode, Fault, Status
 from cip_ros.device.trace import TraceRow
+from cip_ros.environ import set_for
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,14 +77,8 @@ DECEL = device_limits(from_flat({'rig.command_timeout_s': TIMEOUT_S})).decel_ste
 @pytest.fixture(autouse=True, scope='module')
 def _local_discovery() -> Iterator[None]:
     """DDS discovery on this host only, for the test process and the graphs it starts."""
-    saved = {k: os.environ.get(k) for k in LOCAL_DISCOVERY}
-    os.environ.update(LOCAL_DISCOVERY)
-    yield
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    with set_for(LOCAL_DISCOVERY):
+        yield
 
 
 class Probe(Node):

@@ -76,6 +76,7 @@ from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.safety import ArmState, stop_time_bound_s
 from cip_ros.core.scenarios import Scenario
+from cip_ros.environ import set_for
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.encoder_driver import EncoderDriver
@@ -99,14 +100,8 @@ COMMON_KEYS = ('loop_rate_hz', 'latency_median_ms', 'latency_max_ms', 'rejected_
 @pytest.fixture(autouse=True, scope='module')
 def _local_discovery() -> Iterator[None]:
     """DDS discovery on this host only, for the test process and the graphs it starts."""
-    saved = {k: os.environ.get(k) for k in LOCAL_DISCOVERY}
-    os.environ.update(LOCAL_DISCOVERY)
-    yield
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    with set_for(LOCAL_DISCOVERY):
+        yield
 
 
 def _stamp(ns: int) -> Time:

@@ -2,13 +2,11 @@
 
 Set in the process's environment before ``rclpy.init``. In Fast DDS's shared-memory
 transport each port is guarded by interprocess mutexes that are not robust, and a send
-waits 1 s on one (2 s in one path) before it gives up. A peer process killed while it
-holds one leaves it held, and every later send to that peer, in whichever thread
-publishes, waits that long. With shared memory the fault tests saw the rig process
-stop for 1 s (once for 1 s, then 2 s) right after a peer was SIGKILLed, in 4 of about
-220 kills, and a native stack of one such stop shows its publish waiting on that lock;
-a rig's cart would have run on at its last rate meanwhile. Over UDP a dead peer costs
-a send nothing (none in 180 kills).
+waits 1 s on one (2 s in one path) before it gives up (eProsima/Fast-DDS#1144,
+eProsima/Fast-DDS#5469). A peer process killed while it holds one leaves it held, and
+every later send to that peer, in whichever thread publishes, waits that long: the loop
+stops for a second after a peer is SIGKILLed, and a rig's cart runs on at its last rate
+meanwhile. Over UDP a dead peer costs a send nothing.
 
 - By default ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``, unless the environment sets it.
 - ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (or a value rcl does not know, which it
@@ -32,6 +30,8 @@ from collections.abc import Iterator, Mapping, MutableMapping
 import contextlib
 import logging
 from pathlib import Path
+
+from cip_ros.environ import restored
 
 FASTDDS_TRANSPORTS = 'UDPv4'
 """``FASTDDS_BUILTIN_TRANSPORTS`` of a cip_ros process unless the environment sets it."""
@@ -116,12 +116,5 @@ def transport_chosen(environ: MutableMapping[str, str],
     running the nodes are as they were. (What Fast DDS took from a profile file at a
     process's first participant stays for the process.)
     """
-    saved = {name: environ.get(name) for name in _TRANSPORT_VARIABLES}
-    try:
+    with restored(environ, _TRANSPORT_VARIABLES):
         yield choose_transport(environ, fresh_process)
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                environ.pop(name, None)
-            else:
-                environ[name] = value

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import as_completed, Future, ProcessPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 import math
 import multiprocessing
@@ -29,6 +28,7 @@ from cip_ros.core.errors import CipError, ConfigError
 from cip_ros.core.records import PlantState
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
+from cip_ros.environ import set_for
 
 INITIAL_NAMES = ('initial.x_m', 'initial.x_dot_m_s', 'initial.theta_rad',
                  'initial.theta_dot_rad_s')
@@ -219,26 +219,11 @@ class Engine:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(
                     self.workers, mp_context=multiprocessing.get_context('spawn'))
-            with _worker_environ():  # a spawning pool starts its processes in submit()
+            with set_for(WORKER_ENVIRON):  # a spawning pool starts its processes in submit()
                 futures: dict[Future[Row], int] = {
                     self._pool.submit(run_one, spec): i for i, spec in enumerate(specs)}
             for future in as_completed(futures):
                 yield futures[future], future.result()
-
-
-@contextmanager
-def _worker_environ() -> Iterator[None]:
-    """WORKER_ENVIRON set in this process's environment, the previous values restored after."""
-    saved = {name: os.environ.get(name) for name in WORKER_ENVIRON}
-    os.environ.update(WORKER_ENVIRON)
-    try:
-        yield
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
 
 
 def _dask_client(address: str) -> Any:

@@ -32,7 +32,7 @@ from rclpy.task import Future
 from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.rig_bridge import RigBridge
 from cip_ros.nodes.sim_graph import compose, DRAIN_S
-from cip_ros.nodes.spin import spin_nodes
+from cip_ros.nodes.spin import spin_nodes, take_flag
 from cip_ros.topics import STEPPER_COMMAND
 
 CONNECT_S = 60.0
@@ -95,10 +95,7 @@ def _transition(bridge: RigBridge, step: str, transition: Callable[[], object],
 def main(args: list[str] | None = None) -> int:
     """Run the composed rig graph (with ``--record``, and the recorder) until stopped."""
     argv = list(sys.argv if args is None else args)
-    ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
-    record = '--record' in argv[:ros_start]
-    if record:
-        argv.remove('--record')
+    record = take_flag(argv, '--record')
     return spin_nodes(compose(GraphArguments(sim=False, record=record)), argv,
                       until=bring_up(record), fresh_process=True)
 

@@ -23,7 +23,7 @@ from rclpy.task import Future
 
 from cip_ros.graph.description import describe, GraphArguments, NodeLaunch
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.spin import spin_nodes
+from cip_ros.nodes.spin import spin_nodes, take_flag
 
 DRAIN_S = 0.3
 """How long the graph keeps spinning after the last sample, so the last messages reach
@@ -88,10 +88,7 @@ def plant_finished(nodes: Sequence[Node]) -> Future[bool]:
 def main(args: list[str] | None = None) -> int:
     """Run the composed graph (with ``--record``, and the recorder) until the scenario ends."""
     argv = list(sys.argv if args is None else args)
-    ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
-    record = '--record' in argv[:ros_start]
-    if record:
-        argv.remove('--record')
+    record = take_flag(argv, '--record')
     return spin_nodes(compose(GraphArguments(record=record)), argv, until=plant_finished,
                       fresh_process=True)
 

@@ -137,6 +137,15 @@ class StopRequest:
                     signal.signal(s, handler)
 
 
+def take_flag(argv: list[str], flag: str) -> bool:
+    """Whether ``flag`` stands before ``--ros-args`` in ``argv``; it is removed from there."""
+    ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    if flag not in argv[:ros_start]:
+        return False
+    argv.remove(flag)
+    return True
+
+
 def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
                until: Callable[[Sequence[Node]], Future[bool] | None] | None = None, *,
                fresh_process: bool = False, namespace: str = DEFAULT_NAMESPACE) -> int:

@@ -25,6 +25,7 @@
 #include "../core/cip_codec.h"
 #include "../core/cip_device.h"
 #include "../core/cip_framer.h"
+#include "../paper_board.h"
 
 #define MAX_TICKS 2000000L
 #define CYCLE 2000L
@@ -78,19 +79,9 @@ __attribute__((noinline)) void bench_tick(const uint8_t *rx, size_t rx_n)
 
 static void setup(void)
 {
-    static const char id[] = "cip-bench";
     cip_msg_t m;
     uint8_t wire[CIP_MAX_WIRE_BYTES];
-    memset(&board, 0, sizeof board);
-    memcpy(board.firmware_id, id, sizeof id - 1);
-    board.cart_counts_per_m = 80000;
-    board.pendulum_counts_per_rev = 1024;
-    board.steps_per_m = 80000;
-    board.max_rate_millisteps_s = 400000000u;
-    board.max_accel_steps_s2 = 16000000u;
-    board.min_command_timeout_us = 2000;
-    board.max_command_timeout_us = 1000000;
-    board.end_stop_modes = 3;
+    cip_paper_board(&board, "cip-bench");
     cip_device_init(&dev, &board);
     cip_framer_init(&framer);
     cip_txbuf_init(&tx);

@@ -14,6 +14,7 @@
 #include "../core/cip_codec.h"
 #include "../core/cip_device.h"
 #include "../core/cip_framer.h"
+#include "../paper_board.h"
 
 #ifndef TICKS
 #define TICKS 200
@@ -89,18 +90,9 @@ static void sys_exit(int code)
 void _start(void);
 void _start(void)
 {
-    static const char id[] = "cip-bench";
     cip_msg_t m;
     uint8_t wire[CIP_MAX_WIRE_BYTES];
-    memcpy(board.firmware_id, id, sizeof id - 1);
-    board.cart_counts_per_m = 80000;
-    board.pendulum_counts_per_rev = 1024;
-    board.steps_per_m = 80000;
-    board.max_rate_millisteps_s = 400000000u;
-    board.max_accel_steps_s2 = 16000000u;
-    board.min_command_timeout_us = 2000;
-    board.max_command_timeout_us = 1000000;
-    board.end_stop_modes = 3;
+    cip_paper_board(&board, "cip-bench");
     cip_device_init(&dev, &board);
     cip_framer_init(&framer);
     cip_txbuf_init(&tx);

@@ -1,21 +1,14 @@
 #include "rig.h"
 
+#include "../paper_board.h"
+
 #include <string.h>
 
 void rig_init(rig_t *r, uint32_t start_us)
 {
-    static const char id[] = "cip-fw-test";
     memset(r, 0, sizeof *r);
-    memcpy(r->board.firmware_id, id, sizeof id - 1);
+    cip_paper_board(&r->board, "cip-fw-test");
     r->board.firmware_version = 0x000100;
-    r->board.cart_counts_per_m = 80000;
-    r->board.pendulum_counts_per_rev = 1024;
-    r->board.steps_per_m = 80000;
-    r->board.max_rate_millisteps_s = 400000000u;
-    r->board.max_accel_steps_s2 = 16000000u;
-    r->board.min_command_timeout_us = 2000;
-    r->board.max_command_timeout_us = 1000000;
-    r->board.end_stop_modes = 3;
     cip_device_init(&r->dev, &r->board);
     cip_txbuf_init(&r->tx);
     r->in.t_us = start_us;

@@ -3,6 +3,7 @@
 
 #include "../core/cip_codec.h"
 #include "../core/cip_firmware.h"
+#include "../paper_board.h"
 #include "check.h"
 #include "fake_hal.h"
 
@@ -18,19 +19,9 @@ typedef struct {
 
 static void boot(uint32_t t0)
 {
-    static const char id[] = "cip-fw-glue";
     fake_hal_reset();
     fake_hal.time_us = t0;
-    memset(&board, 0, sizeof board);
-    memcpy(board.firmware_id, id, sizeof id - 1);
-    board.cart_counts_per_m = 80000;
-    board.pendulum_counts_per_rev = 1024;
-    board.steps_per_m = 80000;
-    board.max_rate_millisteps_s = 400000000u;
-    board.max_accel_steps_s2 = 16000000u;
-    board.min_command_timeout_us = 2000;
-    board.max_command_timeout_us = 1000000;
-    board.end_stop_modes = 3;
+    cip_paper_board(&board, "cip-fw-glue");
     CHECK_EQ(cip_board_check(&board), 0);
     cip_fw_init(&fw, &board, 100);
     tx_read = 0;

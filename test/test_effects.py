@@ -1,7 +1,8 @@
 """Plant effects (effects.*) against closed forms and limiting cases; the fused runner.
 
 Every effect is off by default, and then the plant, the encoders and both runners give
-today's floats to the last bit. Each effect is checked against physics computed here from
+today's trajectory (to 1e-6, see TODAY_AT_4_S), the fused and the stepwise runner the same
+floats to the last bit. Each effect is checked against physics computed here from
 the parameters, not against the package's own output.
 """
 
@@ -40,12 +41,17 @@ HANGING = math.pi
 
 # Sample 4000 (t = 4 s) of the paper's stabilisation run with encoders and the Kalman filter,
 # as the loop gave it before the plant effects existed: [x, x_dot, theta, theta_dot], u.
+# Computed on an x86-64 with AVX-512. numpy's SIMD kernels and libm differ in the last bits
+# between CPUs, and 4000 samples of feedback carry that into the angle: an AMD EPYC with
+# AVX2 ends 3.1e-7 rad away. So they are compared to TODAY_ATOL, far below what a physical
+# effect left on (a tip mass, a friction, a lag) moves in 4 s.
 TODAY_AT_4_S = {
     'ilqr': (('-0x1.141f212d77319p-3', '-0x1.1def19ca5476ep-3', '0x1.1bc8c027f7810p-7',
               '0x1.1f6404aca14d5p-6'), '-0x1.a606efc1ac7c0p-7'),
     'smc': (('-0x1.af0d844d013aap-4', '0x1.11c304abf4d86p-4', '0x1.1d80e4da74072p-11',
              '-0x1.7ff3b10e8b8d9p-9'), '-0x1.1ee66d2497ab2p-4'),
 }
+TODAY_ATOL = 1e-6
 ALL_EFFECTS = {'effects.tip_mass_kg': 0.05, 'effects.coulomb_friction_n_m': 0.0005,
                'effects.drive_lag_s': 0.005, 'effects.lost_steps_force_n': 12.0,
                'effects.actuation_delay_samples': 2, 'effects.cart_noise_counts': 0.5,
@@ -83,15 +89,16 @@ def _free_swing(plant: CartPendulumPlant, n: int) -> np.ndarray:
 
 # --- all effects off -----------------------------------------------------------------------
 @pytest.mark.parametrize('controller', ['ilqr', 'smc'])
-def test_with_every_effect_off_the_loop_gives_todays_floats(stabilization: Scenario,
-                                                            controller: str) -> None:
+def test_with_every_effect_off_the_loop_gives_todays_trajectory(stabilization: Scenario,
+                                                                controller: str) -> None:
     config = from_flat({'controller_type': controller}, Config())
     assert config.effects == PlantEffects()
     for run in (run_closed_loop(config, stabilization, duration_s=4.0),
                 run_stepwise(config, stabilization, duration_s=4.0)):
         state, command = TODAY_AT_4_S[controller]
-        assert [v.hex() for v in run.true_state[-1]] == list(state)
-        assert run.command_m_s2[-1].hex() == command
+        want = [float.fromhex(v) for v in (*state, command)]
+        got = [*run.true_state[-1], run.command_m_s2[-1]]
+        np.testing.assert_allclose(got, want, rtol=0.0, atol=TODAY_ATOL)
 
 
 @pytest.mark.parametrize('sensors', ['encoders', 'ideal'])

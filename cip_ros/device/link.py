@@ -20,6 +20,7 @@ from collections import deque
 from collections.abc import Callable
 import logging
 import os
+import select
 import threading
 import time
 from typing import Any, NamedTuple
@@ -41,6 +42,8 @@ from cip_ros.device.protocol import Message, PROTOCOL_VERSION, State, wrap_u32
 from cip_ros.device.sequence import SequenceTracker
 
 ClockNs = Callable[[], int]
+READ_CHUNK = 65536
+"""Most bytes one read of the port's descriptor takes (a STATE frame is 47)."""
 _LOG = logging.getLogger(__name__)
 
 
@@ -347,15 +350,22 @@ class SerialLink:
 
     def _run(self) -> None:
         port = self._serial
+        fd = getattr(port, 'fd', None)
+        abort = getattr(port, 'pipe_abort_read_r', None)
+        fds = (fd, abort) if isinstance(fd, int) and isinstance(abort, int) else None
         while not self._stop.is_set():
             try:
-                waiting = port.in_waiting
-                data = port.read(waiting or 1)
-                now = self.clock_ns()
-                if data and not waiting:
-                    more = port.in_waiting
-                    if more:
-                        data += port.read(more)
+                if fds is not None:
+                    data = self._read_fd(*fds)
+                    now = self.clock_ns()
+                else:
+                    waiting = port.in_waiting
+                    data = port.read(waiting or 1)
+                    now = self.clock_ns()
+                    if data and not waiting:
+                        more = port.in_waiting
+                        if more:
+                            data += port.read(more)
             except (serial.SerialException, OSError, TypeError, AttributeError) as err:
                 if not self._stop.is_set():
                     self.lost_reason = f'read from {self.port} failed: {err}'
@@ -368,6 +378,28 @@ class SerialLink:
             self._watch(now)
         with self._ready:
             self._ready.notify_all()
+
+    def _read_fd(self, fd: int, abort: int) -> bytes:
+        """What the port's non-blocking descriptor holds, waiting up to the read timeout.
+
+        pyserial's ``read`` does the same with more work per call (a timeout object, a
+        size check, and ``in_waiting`` to size it), which a 1 kHz stream pays on every
+        frame. Its abort pipe is watched too, so ``close`` ends the wait at once.
+        """
+        readable, _, _ = select.select([fd, abort], [], [], self._read_timeout_s)
+        if not readable:
+            return b''
+        if abort in readable:
+            os.read(abort, 1000)
+            return b''
+        try:
+            data = os.read(fd, READ_CHUNK)
+        except BlockingIOError:
+            return b''
+        if not data:  # readable without data: the other end has gone
+            raise serial.SerialException('device reports readiness to read but returned no '
+                                         'data (device disconnected?)')
+        return data
 
     def _frame(self, now: int, frame: bytes) -> None:
         try:

@@ -107,11 +107,15 @@ class LatencyHistogram:
 
     def percentile_ns(self, q: float) -> float:
         """Nearest-rank q-th percentile (ns, the lower edge of its bin); NaN when empty."""
+        return self.percentiles_ns(q)[0]
+
+    def percentiles_ns(self, *qs: float) -> list[float]:
+        """:meth:`percentile_ns` of each of ``qs``, from one pass over the bins."""
         if self.count == 0:
-            return math.nan
-        k = nearest_rank(self.count, q)
-        index = int(np.searchsorted(np.cumsum(self.counts), k + 1))
-        return self._lower_edge(index)
+            return [math.nan] * len(qs)
+        ranks = [nearest_rank(self.count, q) + 1 for q in qs]
+        indices = np.searchsorted(np.cumsum(self.counts), ranks)
+        return [self._lower_edge(int(i)) for i in indices]
 
     def reset(self) -> None:
         """Forget every value."""

@@ -90,6 +90,11 @@ WARN_COUNTERS = ('commands_refused', 'commands_not_armed', 'device_timeouts', 'R
                  'ACCEL_LIMITED', 'DIRECTION_BLOCKED', 'COMMAND_STALE')
 """Counters whose growth between two reports is a warning (the device's LATE_TICK is
 counted and reported, but it is the device's timing, not the loop's)."""
+_CONFIGURED = int(Status.CONFIGURED)
+_OUTPUTS_ENABLED = int(Status.OUTPUTS_ENABLED)
+_ARMED = int(DeviceMode.ARMED)
+# Plain ints for the per-STATE path: ``int & IntFlag`` builds a flag object each time,
+# a few microseconds per test on a 1 kHz stream.
 
 
 class Sample(NamedTuple):
@@ -129,7 +134,9 @@ class LatencyWindow:
     """Sample latch -> COMMAND arrival on the device clock (spec 7.6), per report period."""
 
     def __init__(self) -> None:
-        self.histogram = LatencyHistogram(bin_ns=10_000, max_ns=100_000_000)
+        # 10 us bins up to 20 ms, 1.6 % wide beyond: a few thousand bins, so that a report
+        # (percentiles, reset) stays cheap beside the loop it runs between.
+        self.histogram = LatencyHistogram(bin_ns=10_000, max_ns=20_000_000, octave_bins=64)
         self.late = 0
         self.total = 0
 
@@ -142,9 +149,10 @@ class LatencyWindow:
     def values(self) -> list[tuple[str, Any]]:
         """Median, p99 and late share since the last call, then start again."""
         h = self.histogram
+        median_ns, p99_ns = h.percentiles_ns(50, 99)
         out: list[tuple[str, Any]] = [
-            ('device_latency_median_ms', h.percentile_ns(50) * 1e-6),
-            ('device_latency_p99_ms', h.percentile_ns(99) * 1e-6),
+            ('device_latency_median_ms', median_ns * 1e-6),
+            ('device_latency_p99_ms', p99_ns * 1e-6),
             ('device_latency_max_ms', h.largest_ns * 1e-6 if h.count else math.nan),
             ('commands_late', self.late), ('commands_measured', h.count)]
         h.reset()
@@ -438,7 +446,7 @@ class RigSession:
         """A STATE: the clock, the counters, mode and faults, latency, the sample."""
         previous = self.state
         if previous is not None and self.identity is not None and self.failure is None and (
-                previous.status & Status.CONFIGURED and not s.status & Status.CONFIGURED):
+                previous.status & _CONFIGURED and not s.status & _CONFIGURED):
             self._fail(f'the device restarted (STATE seq {s.seq}, faults '
                        f'{flag_names(s.faults, Fault)}): configure it again')
         self.state, self.state_rx_ns = s, rx_ns
@@ -456,7 +464,7 @@ class RigSession:
             self.clock.add_host_to_device(tx_ns, s.command_rx_us)
             self.counters['commands_applied'] += 1
             self._applied_since_arm += 1
-        if not s.status & Status.OUTPUTS_ENABLED:
+        if not s.status & _OUTPUTS_ENABLED:
             self.direction.restart()
         # Device time -> the link's monotonic clock -> the wall clock the loop stamps on;
         # never later than the frame's arrival, always after the previous sample.
@@ -572,7 +580,7 @@ class RigSession:
 
     def _device_armed(self) -> bool:
         state = self.state
-        return self._arming is not None or (state is not None and state.mode == DeviceMode.ARMED)
+        return self._arming is not None or (state is not None and state.mode == _ARMED)
 
     def _rearm(self, rate_millisteps_s: int) -> str | None:
         """Send ARM before the command when the device may be armed again; else why not."""

@@ -212,11 +212,13 @@ class StepperDriverNode(CipNode):
                 self._pulses_out.write(out, stamp_ns))
 
     def _publish(self, msgs: Messages) -> None:
-        # The applied acceleration goes first: the estimator needs it before the plant's
-        # next sample can reach it.
+        # The pulse command goes first: it is what the plant or the device waits for, and
+        # in one process the executor runs callbacks in the order their messages came.
+        # The estimator needs the applied acceleration only at the next sample, which
+        # comes after the plant has answered this command (in lock-step it waits for it).
+        self.pulses_pub.publish(msgs[2])
         self.applied_pub.publish(msgs[0])
         self.disturbance_pub.publish(msgs[1])
-        self.pulses_pub.publish(msgs[2])
 
     # Refusal and the stop ramp -----------------------------------------------------------
     def _count_commanders(self) -> None:

@@ -23,11 +23,13 @@ mismatch"); the parser accepts up to :data:`MAX_TRAILING_BYTES`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 import math
 import struct
 
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import HealthReport
 
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 ACCEL_STAMPED = 'geometry_msgs/msg/AccelStamped'
@@ -356,3 +358,43 @@ class StampTemplate:
         """The message with its leading stamp = ``stamp_ns``."""
         self._stamp.pack_into(self._buf, 4, *divmod(stamp_ns, 1_000_000_000))
         return bytes(self._buf)
+
+
+_U32 = struct.Struct('<I')
+_DIAGNOSTIC_HEAD = struct.Struct('<iII')  # stamp sec, nanosec, frame_id length (1: "")
+_PADDING = (b'', b'\x00\x00\x00', b'\x00\x00', b'\x00')  # by length % 4
+
+
+def diagnostic_array_cdr(stamp_ns: int, reports: Sequence[HealthReport]) -> bytes:
+    """``reports`` as one serialised diagnostic_msgs/DiagnosticArray (little-endian CDR).
+
+    The message a node publishes once a period, built without message objects: rclpy's
+    DiagnosticArray, DiagnosticStatus and KeyValue instances and their conversion cost
+    more than this, and the report runs between two loop samples. An empty frame_id,
+    level as one octet, strings as UTF-8, padding bytes zero.
+    """
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    parts = [b'\x00\x01\x00\x00', _DIAGNOSTIC_HEAD.pack(sec, nanosec, 1),
+             b'\x00\x00\x00\x00',  # frame_id's NUL, padded to 4
+             _U32.pack(len(reports))]
+    size = 20  # bytes so far, the encapsulation header included
+    for report in reports:
+        parts.append(bytes((int(report.level),)))
+        size += 1
+        for text in (report.name, report.message, report.hardware_id):
+            size = _string(parts, size, text)
+        padding = _PADDING[size % 4]
+        parts += (padding, _U32.pack(len(report.values)))
+        size += len(padding) + 4
+        for key, value in report.values:
+            size = _string(parts, size, key)
+            size = _string(parts, size, value)
+    return b''.join(parts)
+
+
+def _string(parts: list[bytes], size: int, text: str) -> int:
+    """Append a CDR string (aligned length, UTF-8, NUL) at offset ``size``; the new size."""
+    data = text.encode()
+    padding = _PADDING[size % 4]
+    parts += (padding, _U32.pack(len(data) + 1), data, b'\x00')
+    return size + len(padding) + 5 + len(data)

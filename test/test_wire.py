@@ -12,6 +12,7 @@ import random
 import struct
 
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
@@ -21,6 +22,7 @@ from sensor_msgs.msg import JointState
 from cip_ros import conversions as conv
 from cip_ros import wire
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
 
 RNG = random.Random(20261215)
@@ -181,3 +183,17 @@ def test_stamps_of_raw_messages() -> None:
         conv.stamp_of_cdr(b'\x00\x01\x00\x00\x01')
     with pytest.raises(ValueError, match='no reader'):
         wire.LayoutReader('std_msgs/msg/Float64', ('data',), 'x')
+
+
+def test_diagnostic_arrays_deserialise_to_what_the_message_builder_makes() -> None:
+    values = tuple((f'key_{i}' + 'x' * (i % 5), 'v' * (i % 4)) for i in range(23))
+    reports = [HealthReport('rig_bridge: device', Health.WARN, 'active, ±0.1 mm', 'dev 1',
+                            values),
+               HealthReport('c: balance', Health.OK, '', '', ()),
+               HealthReport('odd', Health.STALE, 'abc', 'de', (('', ''), ('k', 'vvv')))]
+    for count in range(len(reports) + 1):
+        for stamp_ns in (0, 1_234_567_891_234):
+            data = wire.diagnostic_array_cdr(stamp_ns, reports[:count])
+            got = deserialize_message(data, DiagnosticArray)
+            assert got == conv.health_to_msg(reports[:count], conv.ns_to_stamp(stamp_ns))
+            assert len(data) == len(serialize_message(got))  # no trailing bytes

@@ -41,6 +41,7 @@ from cip_ros.core.health import Health
 from cip_ros.core.safety import check_not_future, check_sample_age
 from cip_ros.nodes.clocks import resettable_timer_clock
 from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
+from cip_ros.nodes.housekeeping import held_job, HOUSEKEEPING
 from cip_ros.nodes.logs import route_core_logging, ThrottledLog
 from cip_ros.nodes.parameters import NodeParameters
 from cip_ros.sim.pacing import CLOCK_PERIOD_NS
@@ -94,6 +95,9 @@ class CipNode(Node):
     HARDWARE_ID: ClassVar[str] = 'none'
     USES_SIM_TIME_IN_LOCKSTEP: ClassVar[bool] = True
     """A loop node follows /clock in lock-step; the plant, which publishes it, does not."""
+    CHAIN_PLACE: ClassVar[int] = 0
+    """Place in a sample's chain (1 = encoder_driver ... 5 = the node taking the stepper
+    command; 0 = not in it), for housekeeping (cip_ros.nodes.housekeeping)."""
 
     def __init__(self, **kwargs: Any) -> None:
         namespace = kwargs.pop('namespace', None) or ''
@@ -113,6 +117,8 @@ class CipNode(Node):
         self._max_future_ns = 0
         self._lockstep_future_ns = 0
         self._sim_now_ns = -1 << 62  # lock-step: the newest reading of the /clock
+        if self.CHAIN_PLACE:
+            HOUSEKEEPING.register(self, self.CHAIN_PLACE)
 
     # Parameters ---------------------------------------------------------------------
     def declare_config(self, prepare: Callable[[Config], Prepared],
@@ -156,10 +162,12 @@ class CipNode(Node):
         return self.create_subscription(msg_type, topic, run, qos, raw=raw)
 
     def every(self, period_s: float, callback: Callable[[], None], *,
-              resettable: bool = False) -> Timer:
+              resettable: bool = False, held: bool = False) -> Timer:
         """A steady-clock timer whose callback is guarded.
 
         ``resettable``: the node resets this timer, so it gets a clock of its own.
+        ``held``: periodic housekeeping, held while samples flow until a sample's chain
+        has ended (cip_ros.nodes.housekeeping).
         """
         name = getattr(callback, '__name__', 'timer')
 
@@ -171,6 +179,8 @@ class CipNode(Node):
         clock = resettable_timer_clock() if resettable else self.timer_clock
         run: Any = _profiled(self.NAME, f'{name} timer', guarded, timer=True) if PROFILE \
             else guarded
+        if held:
+            run = held_job(self, run)
         # The executor looks at a timer callback's signature on every call (for a
         # TimerInfo argument); a ready-made one saves it building one each time.
         run.__signature__ = NO_ARGUMENTS
@@ -240,9 +250,24 @@ class CipNode(Node):
 
     def start_diagnostics(self, period_s: float) -> NodeDiagnostics:
         """The node's /diagnostics status, every ``period_s`` and on demand."""
-        self.diagnostics = NodeDiagnostics(self, self.TASK, self.HARDWARE_ID, period_s,
-                                           self.monitor, self._status, self.timer_clock)
+        self.diagnostics = NodeDiagnostics(self, self.TASK, self.HARDWARE_ID, self.monitor,
+                                           self._status)
+        self.diagnostics.timer = self.every(period_s, self.diagnostics.publish, held=True)
         return self.diagnostics
+
+    def sample_done(self, stamp_ns: int) -> None:
+        """Count the output for the sample stamped ``stamp_ns``; at the chain's end, more.
+
+        At the end of this process's chain (the node with the highest ``CHAIN_PLACE``)
+        one held housekeeping job runs (cip_ros.nodes.housekeeping).
+        """
+        self.monitor.output(stamp_ns)
+        HOUSEKEEPING.chain_done(self.CHAIN_PLACE)
+
+    def destroy_node(self) -> None:
+        """Leave the process's housekeeping, then destroy the node."""
+        HOUSEKEEPING.unregister(self)
+        super().destroy_node()
 
     def _status(self) -> NodeStatus:
         level, message, own = self.health()

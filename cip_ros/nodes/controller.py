@@ -69,6 +69,7 @@ class ControllerNode(CipNode):
     """Runs the core controller once per state estimate, while armed."""
 
     NAME = 'controller'
+    CHAIN_PLACE = 3
     TASK = 'balance'
 
     def __init__(self, **kwargs: Any) -> None:
@@ -177,7 +178,7 @@ class ControllerNode(CipNode):
         self._last_command_stamp_ns = stamp_ns
         self._last_msg = self._command_out.write(u, stamp_ns)
         self.pub.publish(self._last_msg)
-        self.monitor.output(stamp_ns)
+        self.sample_done(stamp_ns)
 
     # Arming --------------------------------------------------------------------------
     def _arm_on_first_state(self, state: PlantState) -> None:

@@ -28,14 +28,17 @@ import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.clock import Clock
+import numpy as np
 from rclpy.node import Node
+from rclpy.timer import Timer
 
-from cip_ros import conversions as conv
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.stats import percentile
 from cip_ros.topics import DIAGNOSTICS
+from cip_ros.wire import diagnostic_array_cdr
 
+LATENCY_BUFFER = 2048
+"""Latencies a window holds before its buffer grows (a 1 s window at 1 kHz is 1000)."""
 NodeStatus = tuple[Health, str, Sequence[tuple[str, Any]]]
 """What a node reports: level, one-line summary, its own key-value pairs."""
 
@@ -56,7 +59,10 @@ class LoopMonitor:
         self.wall_clock = wall_clock
         self.outputs = 0
         self.last_output_ns: int | None = None
-        self._latencies_ns: list[int] = []
+        # An array, not a list: the report's median is then one partition, a few
+        # microseconds instead of the conversion of a thousand Python ints.
+        self._latencies_ns = np.empty(LATENCY_BUFFER, dtype=np.int64)
+        self._latency_count = 0
         self._window_outputs = 0
         self._window_start_ns = time.monotonic_ns()
 
@@ -65,7 +71,12 @@ class LoopMonitor:
         self.outputs += 1
         self.last_output_ns = time.monotonic_ns()
         if self.wall_clock:
-            self._latencies_ns.append(time.time_ns() - stamp_ns)
+            n = self._latency_count
+            if n == len(self._latencies_ns):  # a window longer than the buffer: grow it
+                self._latencies_ns = np.concatenate((self._latencies_ns,
+                                                     np.empty_like(self._latencies_ns)))
+            self._latencies_ns[n] = time.time_ns() - stamp_ns
+            self._latency_count = n + 1
 
     def input_age_s(self) -> float:
         """Time since the last output (s, steady clock); infinite before the first."""
@@ -77,16 +88,16 @@ class LoopMonitor:
         now = time.monotonic_ns()
         period_s = max((now - self._window_start_ns) * 1e-9, 1e-9)
         rate = (self.outputs - self._window_outputs) / period_s
-        latencies = self._latencies_ns
-        self._latencies_ns = []
+        latencies = self._latencies_ns[:self._latency_count]
+        self._latency_count = 0
         self._window_outputs = self.outputs
         self._window_start_ns = now
         if not self.wall_clock:
             median: Any = 'n/a'
             worst: Any = 'n/a'
-        elif latencies:
+        elif latencies.size:
             median = percentile(latencies, 50.0) * 1e-6
-            worst = max(latencies) * 1e-6
+            worst = int(latencies.max()) * 1e-6
         else:
             median = worst = math.nan
         age = self.input_age_s()
@@ -115,25 +126,23 @@ class NodeDiagnostics:
         What the node does, the second half of the status name ``<node>: <task>``.
     hardware_id : str
         The device the status is about (``none`` for pure software).
-    period_s : float
-        Status period (s, steady clock).
     monitor : LoopMonitor
         The node's output counter.
     collect : callable
         Returns the node's (level, message, own key-value pairs).
-    clock : Clock
-        The steady clock of the status timer.
+
+    The node calls :meth:`publish` from its status timer (``timer``) and on safety events.
     """
 
-    def __init__(self, node: Node, task: str, hardware_id: str, period_s: float,
-                 monitor: LoopMonitor, collect: Callable[[], NodeStatus], clock: Clock) -> None:
+    def __init__(self, node: Node, task: str, hardware_id: str, monitor: LoopMonitor,
+                 collect: Callable[[], NodeStatus]) -> None:
         self._node = node
         self.name = f'{node.get_name()}: {task}'
         self.hardware_id = hardware_id
         self._monitor = monitor
         self._collect = collect
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS.name, 10)
-        self.timer = node.create_timer(period_s, self.publish, clock=clock)
+        self.timer: Timer | None = None
         self.last: HealthReport | None = None
 
     def report(self) -> HealthReport:
@@ -146,5 +155,5 @@ class NodeDiagnostics:
     def publish(self) -> None:
         """Publish the status now."""
         self.last = self.report()
-        stamp = self._node.get_clock().now().to_msg()
-        self._pub.publish(conv.health_to_msg([self.last], stamp))
+        stamp_ns = self._node.get_clock().now().nanoseconds
+        self._pub.publish(diagnostic_array_cdr(stamp_ns, [self.last]))

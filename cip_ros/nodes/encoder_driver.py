@@ -49,6 +49,7 @@ class EncoderDriver(CipNode):
     """Converts each raw sample and republishes it with the sample's stamp."""
 
     NAME = 'encoder_driver'
+    CHAIN_PLACE = 1
     TASK = 'encoders'
 
     def __init__(self, **kwargs: Any) -> None:
@@ -86,7 +87,7 @@ class EncoderDriver(CipNode):
         self._last_stamp_ns = stamp_ns
         self.window.add(stamp_ns, counts)
         self.pub.publish(self._positions_out.write(positions, stamp_ns))
-        self.monitor.output(stamp_ns)
+        self.sample_done(stamp_ns)
 
     def _on_reject(self, err: MessageError) -> None:
         self.log.reject('encoder sample', err)

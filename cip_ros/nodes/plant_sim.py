@@ -60,6 +60,7 @@ class PlantSim(CipNode):
     """The plant simulation node (stands in for the rig's encoders and stepper)."""
 
     NAME = 'plant_sim'
+    CHAIN_PLACE = 5
     TASK = 'simulated rig'
     HARDWARE_ID = 'simulation'
     USES_SIM_TIME_IN_LOCKSTEP = False  # it publishes /clock
@@ -177,7 +178,7 @@ class PlantSim(CipNode):
             return
         if not self.lockstep:
             if self.session.realtime_command(stamp, rate, total, time.time_ns()):
-                self.monitor.output(stamp)
+                self.sample_done(stamp)
             return
         if self.finished.done() or self._end_if_done():
             return
@@ -187,7 +188,7 @@ class PlantSim(CipNode):
             self.log.reject('stepper command', err)
             return
         if advanced:
-            self.monitor.output(stamp)
+            self.sample_done(stamp)
             self._publish_sample()
 
     def _on_recorder_progress(self, msg: Int64) -> None:

@@ -133,7 +133,7 @@ class Recorder(CipNode):
         self._waited_since = time.monotonic_ns()
         self._matched_at: int | None = None
         self._gate_timer = self.every(GATE_PERIOD_S, self._open_gate)
-        self.every(FLUSH_TIMER_S, self._flush)
+        self.every(FLUSH_TIMER_S, self._flush, held=True)
         self.start_diagnostics(self.params.config.diagnostics_period_s)
         self.get_logger().info(f'recording {len(topics)} topics into {path} ({config.storage}, '
                                f'{"simulated" if self.sim_time else "wall-clock"} log time)')

@@ -58,6 +58,7 @@ class RigBridge(CipNode, LifecycleNode):
     """Owns the serial port; streams samples and commands while active."""
 
     NAME = 'rig_bridge'
+    CHAIN_PLACE = 5
     TASK = 'device'
     USES_SIM_TIME_IN_LOCKSTEP = False
 
@@ -254,7 +255,7 @@ class RigBridge(CipNode, LifecycleNode):
             return
         refusal = session.command(stamp_ns, rate_hz, total)
         if refusal is None:
-            self.monitor.output(stamp_ns)
+            self.sample_done(stamp_ns)
         else:
             self.log.warning('command', f'stepper command not sent: {refusal}')
         self._after(session)

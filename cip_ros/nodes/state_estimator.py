@@ -49,6 +49,7 @@ class StateEstimator(CipNode):
     """Runs the core estimator once per position sample."""
 
     NAME = 'state_estimator'
+    CHAIN_PLACE = 2
     TASK = 'estimate'
 
     def __init__(self, **kwargs: Any) -> None:
@@ -139,7 +140,7 @@ class StateEstimator(CipNode):
         self._last_stamp_ns = stamp_ns
         self._last_msg = self._state_out.write(state, stamp_ns)
         self.pub.publish(self._last_msg)
-        self.monitor.output(stamp_ns)
+        self.sample_done(stamp_ns)
 
     def enter_safe_state(self, reason: str) -> None:
         """A fault: publish no estimate (the controller starves and trips)."""

@@ -73,6 +73,7 @@ class StepperDriverNode(CipNode):
     """Runs the core stepper driver once per command; stops the cart when they stop."""
 
     NAME = 'stepper_driver'
+    CHAIN_PLACE = 4
     TASK = 'pulses'
 
     def __init__(self, **kwargs: Any) -> None:
@@ -110,7 +111,7 @@ class StepperDriverNode(CipNode):
                        raw=True)
         self.subscribe(Bool, ARMED.name, self._on_armed, LATCHED_QOS)
         self.start_diagnostics(config.diagnostics_period_s)
-        self.every(COMMANDER_CHECK_PERIOD_S, self._count_commanders)
+        self.every(COMMANDER_CHECK_PERIOD_S, self._count_commanders, held=True)
         if self.realtime:
             # A slow timer looks for silence; a sample-rate one paces the ramp, and runs
             # only while it does (two 1 kHz timers on one executor cost the loop latency).
@@ -203,7 +204,7 @@ class StepperDriverNode(CipNode):
         self._last_stamp_ns = stamp_ns
         self._last_msgs = self._outputs(out, d, stamp_ns)
         self._publish(self._last_msgs)
-        self.monitor.output(stamp_ns)
+        self.sample_done(stamp_ns)
 
     def _outputs(self, out: StepperCommand, disturbance_m_s2: float, stamp_ns: int
                  ) -> Messages:

@@ -27,7 +27,9 @@ from cip_ros.core.records import JointPositions, StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import config_dir, Scenario
 from cip_ros.graph.description import GraphArguments
+from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.controller import ControllerNode
+from cip_ros.nodes.housekeeping import HOUSEKEEPING
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
 from cip_ros.nodes.spin import spin_nodes
@@ -157,6 +159,7 @@ def test_estimator_keeps_its_estimate_unless_its_design_changes(
 
 def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     nodes: list[Node] = []
+    held_before = HOUSEKEEPING.held_total
     probe, graph = _run_graph(monkeypatch, ['-p', 'mode:=realtime', '-p', 'sim.duration_s:=4.0'],
                               nodes=nodes)
     plant = graph[0]
@@ -173,6 +176,11 @@ def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     assert np.max(np.abs(truth[:, 2])) <= 0.125
     assert np.max(np.abs(truth[-1000:, 2])) < 0.03
     assert stats['replies'] > 0.8 * 4000
+    # The status reports (1 s) and commander counts (0.1 s) fell due while samples flowed:
+    # they waited for a chain's end instead of running inside one, and then ran.
+    assert HOUSEKEEPING.held_total - held_before >= 15
+    assert all(n.diagnostics is not None and n.diagnostics.last is not None
+               for n in graph if isinstance(n, CipNode))
 
 
 def test_timers_that_are_reset_have_clocks_of_their_own(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -90,11 +90,11 @@ WARN_COUNTERS = ('commands_refused', 'commands_not_armed', 'device_timeouts', 'R
                  'ACCEL_LIMITED', 'DIRECTION_BLOCKED', 'COMMAND_STALE')
 """Counters whose growth between two reports is a warning (the device's LATE_TICK is
 counted and reported, but it is the device's timing, not the loop's)."""
+# Plain ints for the per-STATE path: ``int & IntFlag`` builds a flag object each time,
+# a few microseconds per test on a 1 kHz stream.
 _CONFIGURED = int(Status.CONFIGURED)
 _OUTPUTS_ENABLED = int(Status.OUTPUTS_ENABLED)
 _ARMED = int(DeviceMode.ARMED)
-# Plain ints for the per-STATE path: ``int & IntFlag`` builds a flag object each time,
-# a few microseconds per test on a 1 kHz stream.
 
 
 class Sample(NamedTuple):

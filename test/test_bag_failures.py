@@ -291,16 +291,37 @@ def test_start_up_errors_are_one_clear_bag_error(tmp_path: Path) -> None:
     assert 'exists already' in _one_line(err)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason='root writes into read-only folders')
+OPEN_BAG = textwrap.dedent("""
+    import sys
+    from cip_ros.bags.errors import BagError
+    from cip_ros.bags.writer import BagWriter
+    try:
+        BagWriter(sys.argv[1]).open()
+    except BagError as err:
+        print(f'BagError: {err}')
+""")
+
+
 def test_a_read_only_parent_is_a_bag_error(tmp_path: Path) -> None:
+    """The writer opens a bag in a folder it may not write into, in a process of its own.
+
+    Root writes into any folder (CAP_DAC_OVERRIDE), so as root that process runs without
+    the capabilities that override file permissions (util-linux's setpriv).
+    """
     parent = tmp_path / 'ro'
     parent.mkdir()
     parent.chmod(0o500)
+    unprivileged = ['setpriv', '--bounding-set', '-dac_override,-dac_read_search'] \
+        if os.geteuid() == 0 else []
     try:
-        with pytest.raises(BagError, match='Permission denied'):
-            BagWriter(parent / 'bag').open()
+        out = subprocess.run([*unprivileged, sys.executable, '-c', OPEN_BAG,
+                              str(parent / 'bag')], capture_output=True, text=True,
+                             timeout=120)
     finally:
         parent.chmod(0o700)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith('BagError: ') and 'Permission denied' in out.stdout, \
+        out.stdout
 
 
 # -- a full disk ---------------------------------------------------------------------------

@@ -20,7 +20,7 @@ import math
 import struct
 
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
@@ -247,19 +247,6 @@ class ClockOut:
     def write(self, stamp_ns: int) -> bytes:
         """The clock at ``stamp_ns``."""
         return self._template.fill(stamp_ns)
-
-
-def health_to_msg(reports: Sequence[HealthReport], stamp: Time) -> DiagnosticArray:
-    """Health reports as one diagnostic_msgs/DiagnosticArray (values as strings)."""
-    msg = DiagnosticArray()
-    msg.header.stamp = stamp
-    for report in reports:
-        status = DiagnosticStatus(name=report.name, message=report.message,
-                                  hardware_id=report.hardware_id)
-        status.level = bytes([int(report.level)])
-        status.values = [KeyValue(key=k, value=v) for k, v in report.values]
-        msg.status.append(status)
-    return msg
 
 
 def msg_to_health(msg: DiagnosticArray) -> list[HealthReport]:

@@ -65,12 +65,13 @@ from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
+from cip_ros import wire
 from cip_ros.core.config import ALL_SPECS, Config, StepperConfig
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.runner import run_closed_loop
@@ -113,7 +114,7 @@ def _stamp(ns: int) -> Time:
 def test_health_reports_round_trip_through_a_diagnostic_array() -> None:
     report = HealthReport('/cip/controller', Health.ERROR, 'tripped: fell', 'cip_ros',
                           (('armed', 'false'), ('trips', '1')))
-    msg = conv.health_to_msg([report], _stamp(5))
+    msg = deserialize_message(wire.diagnostic_array_cdr(5, [report]), DiagnosticArray)
     assert isinstance(msg, DiagnosticArray) and msg.status[0].level == b'\x02'
     assert conv.msg_to_health(msg) == [report]
     assert report.value('trips') == '1'

@@ -2,7 +2,8 @@
 
 Every reader result is compared with what ``rclpy.serialization.deserialize_message``
 makes of the same bytes; every writer's bytes must deserialise to the message the
-``*_to_msg`` builder makes. Malformed input must raise MessageError and nothing else.
+``*_to_msg`` builder makes (for the DiagnosticArray, one built here field by field, and
+its bytes are rosbags' serialiser's). Malformed input must raise MessageError and nothing else.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import random
 import struct
 
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
@@ -21,6 +22,7 @@ from sensor_msgs.msg import JointState
 
 from cip_ros import conversions as conv
 from cip_ros import wire
+from cip_ros.bags.writer import ros_typestore
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
@@ -185,6 +187,33 @@ def test_stamps_of_raw_messages() -> None:
         wire.LayoutReader('std_msgs/msg/Float64', ('data',), 'x')
 
 
+def _diagnostic_array(reports: list[HealthReport], stamp_ns: int) -> DiagnosticArray:
+    """The reports built as rclpy message objects, field by field."""
+    msg = DiagnosticArray()
+    msg.header.stamp = conv.ns_to_stamp(stamp_ns)
+    for report in reports:
+        status = DiagnosticStatus(name=report.name, message=report.message,
+                                  hardware_id=report.hardware_id,
+                                  level=bytes([int(report.level)]))
+        status.values = [KeyValue(key=k, value=v) for k, v in report.values]
+        msg.status.append(status)
+    return msg
+
+
+def _rosbags_diagnostic_array(reports: list[HealthReport], stamp_ns: int) -> bytes:
+    """The reports serialised by rosbags (which zeroes its padding bytes)."""
+    store = ros_typestore()
+    t = store.types
+    msg = t['diagnostic_msgs/msg/DiagnosticArray'](
+        header=t['std_msgs/msg/Header'](stamp=t['builtin_interfaces/msg/Time'](
+            sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=''),
+        status=[t['diagnostic_msgs/msg/DiagnosticStatus'](
+            level=int(r.level), name=r.name, message=r.message, hardware_id=r.hardware_id,
+            values=[t['diagnostic_msgs/msg/KeyValue'](key=k, value=v) for k, v in r.values])
+            for r in reports])
+    return bytes(store.serialize_cdr(msg, 'diagnostic_msgs/msg/DiagnosticArray'))
+
+
 def test_diagnostic_arrays_deserialise_to_what_the_message_builder_makes() -> None:
     values = tuple((f'key_{i}' + 'x' * (i % 5), 'v' * (i % 4)) for i in range(23))
     reports = [HealthReport('rig_bridge: device', Health.WARN, 'active, ±0.1 mm', 'dev 1',
@@ -195,5 +224,6 @@ def test_diagnostic_arrays_deserialise_to_what_the_message_builder_makes() -> No
         for stamp_ns in (0, 1_234_567_891_234):
             data = wire.diagnostic_array_cdr(stamp_ns, reports[:count])
             got = deserialize_message(data, DiagnosticArray)
-            assert got == conv.health_to_msg(reports[:count], conv.ns_to_stamp(stamp_ns))
+            assert got == _diagnostic_array(reports[:count], stamp_ns)
             assert len(data) == len(serialize_message(got))  # no trailing bytes
+            assert data == _rosbags_diagnostic_array(reports[:count], stamp_ns)

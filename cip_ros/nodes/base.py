@@ -252,7 +252,7 @@ class CipNode(Node):
         """The node's /diagnostics status, every ``period_s`` and on demand."""
         self.diagnostics = NodeDiagnostics(self, self.TASK, self.HARDWARE_ID, self.monitor,
                                            self._status)
-        self.diagnostics.timer = self.every(period_s, self.diagnostics.publish, held=True)
+        self.every(period_s, self.diagnostics.publish, held=True)
         return self.diagnostics
 
     def sample_done(self, stamp_ns: int) -> None:

@@ -30,7 +30,6 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.node import Node
-from rclpy.timer import Timer
 
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.stats import percentile
@@ -131,7 +130,7 @@ class NodeDiagnostics:
     collect : callable
         Returns the node's (level, message, own key-value pairs).
 
-    The node calls :meth:`publish` from its status timer (``timer``) and on safety events.
+    The node calls :meth:`publish` from its status timer and on safety events.
     """
 
     def __init__(self, node: Node, task: str, hardware_id: str, monitor: LoopMonitor,
@@ -142,7 +141,6 @@ class NodeDiagnostics:
         self._monitor = monitor
         self._collect = collect
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS.name, 10)
-        self.timer: Timer | None = None
         self.last: HealthReport | None = None
 
     def report(self) -> HealthReport:

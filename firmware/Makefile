@@ -7,6 +7,10 @@
 #   make callgrind       instructions per tick under valgrind (runs it)
 #   make arm-size        the core for a Cortex-M4 (arm-none-eabi-gcc): flash and stack
 #   make thumb-count     Thumb-2 instructions per tick under qemu-arm (user mode)
+#   make board           the NUCLEO-F446RE image: $(BUILD)/board/cip_board.elf, .bin, .map
+#   make qemu            the QEMU netduinoplus2 image: $(BUILD)/qemu/cip_qemu.elf (run it with
+#                        qemu/run-qemu-rig)
+#   BOARD_DEFS=-D... and QEMU_DEFS=-D... add defines to an image (into a fresh BUILD)
 #   make clean
 # BUILD=<dir> builds out of tree (the tests of the Python suite use a temporary one).
 
@@ -26,7 +30,7 @@ TEST_SRC := tests/test_main.c tests/test_codec.c tests/test_fuzz.c tests/test_de
             tests/test_stepgen.c tests/test_firmware.c tests/fake_hal.c tests/msgfields.c tests/rig.c
 TEST_HDR := $(wildcard tests/*.h)
 
-.PHONY: all tests test harness codec-tool bench callgrind arm-size thumb-count clean
+.PHONY: all tests test harness codec-tool bench callgrind arm-size thumb-count board qemu clean
 
 all: $(BUILD)/cip_tests $(BUILD)/cip_harness $(BUILD)/cip_codec_tool $(BUILD)/cip_bench
 
@@ -111,6 +115,55 @@ thumb-count: $(CORE_SRC) bench/bench_arm.c $(CORE_HDR) | $(BUILD)
 	    echo "worst=$$worst: $$n200 instructions for 200 ticks, $$n400 for 400:" \
 	         "$$(( (n400 - n200) / 200 )) per tick"; \
 	done; rm -f $(BUILD)/arm/trace
+
+# ---- images for an STM32F4 (apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi) ----
+# Hard-float ABI on the Cortex-M4F. The core has no floating point; the QEMU image's
+# simulated pendulum computes in double, which the single-precision FPU leaves to
+# libgcc's soft-float routines. -ffp-contract=off keeps its operations as written.
+# -fcallgraph-info=su writes the call graph with each function's stack frame (.ci), from
+# which boards/image_report.py takes the deepest chain.
+ARM_CPU := -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard
+IMG_CFLAGS := $(WARN) $(ARM_CPU) -O2 -g -ffunction-sections -fdata-sections -ffp-contract=off \
+              -fstack-usage -fcallgraph-info=su
+IMG_LDFLAGS := $(ARM_CPU) -nostartfiles --specs=nano.specs -Tboards/stm32f4.ld -Wl,--gc-sections
+IMG_LIBS := -Wl,--start-group -lc -lm -lgcc -Wl,--end-group
+IMG_HDR := $(CORE_HDR) $(wildcard boards/*.h) harness/pendulum.h
+STM32_SRC := boards/stm32f4_startup.c boards/stm32f4_usart.c
+BOARD_SRC := $(STM32_SRC) boards/nucleo_f446re/board.c $(FW_SRC)
+QEMU_SRC := $(STM32_SRC) qemu/qemu_main.c harness/pendulum.c $(FW_SRC)
+BOARD_OBJ := $(patsubst %.c,$(BUILD)/board/obj/%.o,$(BOARD_SRC))
+QEMU_OBJ := $(patsubst %.c,$(BUILD)/qemu/obj/%.o,$(QEMU_SRC))
+QEMU_DEFS ?=
+BOARD_DEFS ?=
+
+$(BUILD)/board/obj/%.o: %.c $(IMG_HDR)
+	@mkdir -p $(dir $@)
+	$(ARM_CC) $(IMG_CFLAGS) $(BOARD_DEFS) -c -o $@ $<
+
+$(BUILD)/qemu/obj/%.o: %.c $(IMG_HDR)
+	@mkdir -p $(dir $@)
+	$(ARM_CC) $(IMG_CFLAGS) $(QEMU_DEFS) -c -o $@ $<
+
+$(BUILD)/board/cip_board.elf: $(BOARD_OBJ) boards/stm32f4.ld boards/nucleo_f446re/memory.ld
+	$(ARM_CC) $(IMG_LDFLAGS) -Lboards/nucleo_f446re -Wl,-Map=$(BUILD)/board/cip_board.map \
+	    -o $@ $(BOARD_OBJ) $(IMG_LIBS)
+
+$(BUILD)/board/cip_board.bin: $(BUILD)/board/cip_board.elf
+	arm-none-eabi-objcopy -O binary $< $@
+
+board: $(BUILD)/board/cip_board.bin
+	arm-none-eabi-size $(BUILD)/board/cip_board.elf
+	python3 boards/image_report.py --flash 524288 --ram 131072 $(BUILD)/board/cip_board.elf \
+	    $(BUILD)/board/obj
+
+$(BUILD)/qemu/cip_qemu.elf: $(QEMU_OBJ) boards/stm32f4.ld qemu/memory.ld
+	$(ARM_CC) $(IMG_LDFLAGS) -Lqemu -Wl,-Map=$(BUILD)/qemu/cip_qemu.map -o $@ $(QEMU_OBJ) \
+	    $(IMG_LIBS)
+
+qemu: $(BUILD)/qemu/cip_qemu.elf
+	arm-none-eabi-size $(BUILD)/qemu/cip_qemu.elf
+	python3 boards/image_report.py --flash 1048576 --ram 131072 $(BUILD)/qemu/cip_qemu.elf \
+	    $(BUILD)/qemu/obj
 
 clean:
 	rm -rf $(BUILD)

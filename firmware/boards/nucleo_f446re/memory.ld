@@ -1,0 +1,7 @@
+/* STM32F446RE: 512 KB flash, 128 KB SRAM (SRAM1 112 KB + SRAM2 16 KB, contiguous);
+ * RM0390 2.3 memory map. */
+MEMORY
+{
+    FLASH (rx)  : ORIGIN = 0x08000000, LENGTH = 512K
+    RAM   (rwx) : ORIGIN = 0x20000000, LENGTH = 128K
+}

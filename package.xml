@@ -42,6 +42,7 @@
   <exec_depend>python-cobs-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-crcmod</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>
   <test_depend>python3-ruff-pip</test_depend>
   <test_depend>python3-mypy</test_depend>

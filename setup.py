@@ -1,30 +1,25 @@
 """Build script of the cip_ros ament_python package."""
 
+import ast
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = 'cip_ros'
 
-EXECUTABLES = {
-    'plant_sim': 'cip_ros.nodes.plant_sim:main',
-    'encoder_driver': 'cip_ros.nodes.encoder_driver:main',
-    'state_estimator': 'cip_ros.nodes.state_estimator:main',
-    'controller': 'cip_ros.nodes.controller:main',
-    'stepper_driver': 'cip_ros.nodes.stepper_driver:main',
-    'sim_graph': 'cip_ros.nodes.sim_graph:main',
-    'recorder': 'cip_ros.nodes.recorder:main',
-    'simulate': 'cip_ros.tools.simulate:main',
-    'experiment': 'cip_ros.tools.experiment:main',
-    'analyze': 'cip_ros.tools.analyze:main',
-    'sweep': 'cip_ros.tools.sweep:main',
-    'calibrate': 'cip_ros.tools.calibrate:main',
-    'repair': 'cip_ros.bags.repair:main',
-    'reference': 'cip_ros.tools.reference:main',
-    'virtual_rig': 'cip_ros.device.virtual_rig:main',
-    'rig_bridge': 'cip_ros.nodes.rig_bridge:main',
-    'rig_graph': 'cip_ros.nodes.rig_graph:main',
-}
+
+def programs() -> dict[str, str]:
+    """The executables of cip_ros/programs.py (read, not imported: setup runs without deps)."""
+    tree = ast.parse((Path(__file__).parent / PACKAGE / 'programs.py').read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(
+                isinstance(t, ast.Name) and t.id == 'PROGRAMS' for t in node.targets):
+            return dict(ast.literal_eval(node.value))
+    raise RuntimeError('cip_ros/programs.py defines no PROGRAMS')
+
+
+EXECUTABLES = programs()
 
 setup(
     name=PACKAGE,
@@ -34,7 +29,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
-        (f'share/{PACKAGE}/config', glob('config/*.yaml')),
+        (f'share/{PACKAGE}/config', glob('config/*.yaml') + glob('config/*.xml')),
+        (f'share/{PACKAGE}/layouts', glob('layouts/*')),
         (f'share/{PACKAGE}/launch', glob('launch/*.launch.py')),
         (f'share/{PACKAGE}/urdf', glob('urdf/*.urdf')),
         (f'share/{PACKAGE}/rviz', glob('rviz/*.rviz')),
@@ -49,6 +45,6 @@ setup(
     description='Cart inverted pendulum balancing (ILQR / integral SMC) as ROS 2 nodes',
     license='Apache-2.0',
     entry_points={
-        'console_scripts': [f'{name} = {target}' for name, target in EXECUTABLES.items()],
+        'console_scripts': [f'{name} = cip_ros.programs:{name}' for name in EXECUTABLES],
     },
 )

@@ -21,7 +21,7 @@ import struct
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import AccelStamped
+from geometry_msgs.msg import AccelStamped, Vector3Stamped
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -31,7 +31,13 @@ from std_srvs.srv import Trigger
 from cip_ros import wire
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health, HealthReport
-from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
+from cip_ros.core.records import (
+    ControlCommand,
+    EncoderCounts,
+    JointPositions,
+    PlantState,
+    StepperCommand,
+)
 from cip_ros.topics import (
     CART_ENCODER,
     CART_JOINT,
@@ -222,6 +228,21 @@ class AccelOut:
     def write(self, acceleration_m_s2: float, stamp_ns: int) -> bytes:
         """The message for ``acceleration_m_s2`` stamped ``stamp_ns``."""
         return self._template.fill(stamp_ns, acceleration_m_s2)
+
+
+class SurfaceOut:
+    """``controller/surface`` messages (Vector3Stamped: the sliding variable, the integral)."""
+
+    def __init__(self) -> None:
+        self._msg = Vector3Stamped()
+        self._msg.header.frame_id = RAIL_FRAME
+
+    def write(self, command: ControlCommand, stamp_ns: int) -> Vector3Stamped:
+        """The message of one controller output, stamped ``stamp_ns`` (reused)."""
+        self._msg.header.stamp = ns_to_stamp(stamp_ns)
+        self._msg.vector.x = float(command.sliding_variable)
+        self._msg.vector.y = float(command.integral_state_m_s)
+        return self._msg
 
 
 class StepperOut:

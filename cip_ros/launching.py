@@ -11,6 +11,8 @@ a ROS installation).
 from __future__ import annotations
 
 import os
+import shlex
+import tempfile
 from typing import Any
 
 from ament_index_python.packages import get_package_share_directory
@@ -23,7 +25,8 @@ from launch_ros.event_handlers import OnStateTransition
 from launch_ros.events.lifecycle import ChangeState
 from lifecycle_msgs.msg import Transition
 
-from cip_ros.graph.description import CHOICES, describe, GraphArguments
+from cip_ros.core.config import Config, load_config
+from cip_ros.graph.description import CHOICES, DEFAULT_NAMESPACE, describe, GraphArguments
 from launch import LaunchDescription  # type: ignore[attr-defined,unused-ignore]
 
 BOOLEANS = ('sim', 'record', 'rviz')
@@ -38,6 +41,10 @@ def argument_table(rig: bool) -> list[tuple[str, str, str]]:
     table = [
         ('params_file', _share('config', 'cip_ros.yaml'), 'ROS parameters file: every '
          'parameter of every node (docs/parameters.md)'),
+        ('overrides_file', '', 'a second parameters file, read after params_file (e.g. '
+         'config/rig_like.yaml); empty: none'),
+        ('ros_args', '', 'more ROS arguments for every node, as on a command line (e.g. '
+         '"-p k_sw:=2.0 --log-level debug"); after the files and the arguments above'),
         ('namespace', '/cip', 'namespace of every node'),
         ('mode', '', 'lockstep or realtime; empty: the parameters file decides'),
         ('controller_type', '', 'ilqr or smc; empty: the parameters file decides'),
@@ -84,10 +91,11 @@ def graph_actions(values: dict[str, str], rig: bool) -> list[Any]:
     """The launch actions of the described graph (plus RViz when asked for)."""
     graph = graph_arguments(values, rig)
     ros_arguments = ['--enclave', values['enclave']] if values.get('enclave') else []
+    ros_arguments += shlex.split(values.get('ros_args', ''))
+    files = [f for f in (graph.params_file, values.get('overrides_file', '')) if f]
     actions: list[Any] = []
     for node in describe(graph):
-        parameters = [graph.params_file, node.parameters] if graph.params_file \
-            else [node.parameters]
+        parameters = [*files, node.parameters]
         lifecycle = node.name == 'rig_bridge'
         action = (LifecycleNode if lifecycle else Node)(
             package='cip_ros', executable=node.executable, name=node.name,
@@ -101,8 +109,20 @@ def graph_actions(values: dict[str, str], rig: bool) -> list[Any]:
         if lifecycle:
             actions += _bring_up(action)
     if values.get('rviz') == 'true':
-        actions += _visualisation(graph.namespace)
+        actions += _visualisation(graph.namespace, sim_time=_lockstep(graph, files))
     return actions
+
+
+def _lockstep(graph: GraphArguments, files: list[str]) -> bool:
+    """Whether the graph runs in simulated time (its mode argument, else its files)."""
+    if not graph.sim:
+        return False
+    if graph.mode:
+        return graph.mode == 'lockstep'
+    config = Config()
+    for path in files:
+        config = load_config(path, config)
+    return config.mode == 'lockstep'
 
 
 def _bring_up(bridge: Any) -> list[Any]:
@@ -116,13 +136,29 @@ def _bring_up(bridge: Any) -> list[Any]:
             change(Transition.TRANSITION_CONFIGURE)]
 
 
-def _visualisation(namespace: str) -> list[Any]:
+def _visualisation(namespace: str, sim_time: bool) -> list[Any]:
+    """robot_state_publisher and RViz in the graph's namespace and time."""
     with open(_share('urdf', 'cip_ros.urdf'), encoding='utf-8') as urdf:
         description = urdf.read()
     return [Node(package='robot_state_publisher', executable='robot_state_publisher',
-                 namespace=namespace, parameters=[{'robot_description': description}]),
+                 namespace=namespace, parameters=[{'robot_description': description,
+                                                   'use_sim_time': sim_time}]),
             Node(package='rviz2', executable='rviz2', namespace=namespace,
-                 arguments=['-d', _share('rviz', 'cip_ros.rviz')])]
+                 parameters=[{'use_sim_time': sim_time}],
+                 arguments=['-d', rviz_config(namespace)])]
+
+
+def rviz_config(namespace: str) -> str:
+    """The RViz configuration, its topics moved from /cip to ``namespace`` (a copy)."""
+    path = _share('rviz', 'cip_ros.rviz')
+    if namespace.rstrip('/') == DEFAULT_NAMESPACE:
+        return path
+    with open(path, encoding='utf-8') as source:
+        text = source.read().replace(f'{DEFAULT_NAMESPACE}/', f'{namespace.rstrip("/")}/')
+    handle, copy = tempfile.mkstemp(prefix='cip_ros_', suffix='.rviz')
+    with os.fdopen(handle, 'w', encoding='utf-8') as out:
+        out.write(text)
+    return copy
 
 
 def launch_description(rig: bool) -> LaunchDescription:

@@ -14,6 +14,7 @@ NAMESPACE = '/cip'
 
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 ACCEL_STAMPED = 'geometry_msgs/msg/AccelStamped'
+VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
 FLOAT64 = 'std_msgs/msg/Float64'
@@ -33,101 +34,122 @@ RAIL_FRAME = 'rail'
 
 
 class Topic(NamedTuple):
-    """One topic of the graph."""
+    """One topic of the graph.
+
+    Who publishes and subscribes, and with which QoS, is each node's declaration
+    (cip_ros.graph.interfaces); ``others`` names users outside the graph.
+    """
 
     name: str
     msgtype: str
-    producer: str
-    consumers: str
     content: str
     rate: str = 'sample rate (1 kHz)'
-    qos: str = 'loop'
+    others: str = ''
 
 
 ENCODER_COUNTS = Topic(
-    'encoder/counts', JOINT_STATE, 'plant_sim (or the rig)', 'encoder_driver',
+    'encoder/counts', JOINT_STATE,
     'raw encoder counts: name [cart_encoder, pendulum_encoder], position in counts')
 JOINT_POSITIONS = Topic(
-    'joint_states', JOINT_STATE, 'encoder_driver', 'state_estimator',
-    'measured positions: name [cart, pendulum], position [m, rad]')
+    'joint_states', JOINT_STATE,
+    'measured positions: name [cart, pendulum], position [m, rad]',
+    others='robot_state_publisher, RViz')
 STATE_ESTIMATE = Topic(
-    'state_estimate', JOINT_STATE, 'state_estimator', 'controller',
+    'state_estimate', JOINT_STATE,
     'estimated state: name [cart, pendulum], position [m, rad], velocity [m/s, rad/s]')
 COMMAND = Topic(
-    'command', ACCEL_STAMPED, 'controller', 'stepper_driver',
-    'commanded cart acceleration u: accel.linear.x (m/s^2)')
+    'command', ACCEL_STAMPED, 'commanded cart acceleration u: accel.linear.x (m/s^2)')
 STEPPER_COMMAND = Topic(
-    'stepper/command', JOINT_STATE, 'stepper_driver', 'plant_sim (or the rig)',
+    'stepper/command', JOINT_STATE,
     'pulses: name [cart_stepper], position = total microsteps issued, '
     'velocity = step rate (microsteps/s, sign = direction)')
 APPLIED_ACCELERATION = Topic(
-    'stepper/applied_acceleration', ACCEL_STAMPED, 'stepper_driver', 'state_estimator',
+    'stepper/applied_acceleration', ACCEL_STAMPED,
     'acceleration after the stepper limits, matched disturbance included: '
     'accel.linear.x (m/s^2)')
 DISTURBANCE = Topic(
-    'disturbance', ACCEL_STAMPED, 'stepper_driver', 'analysis',
-    'matched disturbance d_m injected at the actuator: accel.linear.x (m/s^2)')
+    'disturbance', ACCEL_STAMPED,
+    'matched disturbance d_m injected at the actuator: accel.linear.x (m/s^2)',
+    others='analysis')
 TRUE_STATE = Topic(
-    'ground_truth/state', JOINT_STATE, 'plant_sim', 'analysis',
-    'true state: name [cart, pendulum], position [m, rad], velocity [m/s, rad/s]')
+    'ground_truth/state', JOINT_STATE,
+    'true state: name [cart, pendulum], position [m, rad], velocity [m/s, rad/s]',
+    others='analysis')
 
+SURFACE = Topic(
+    'controller/surface', VECTOR3_STAMPED,
+    "the controller's own variables per sample, stamped as the command: vector.x = the "
+    'sliding variable s of eq. (13) (NaN under the ILQR), vector.y = the integral of the '
+    'cart position (m s); published while subscribed',
+    others='PlotJuggler, Foxglove (layouts/)')
 ARMED = Topic(
-    'controller/armed', BOOL, 'controller', 'stepper_driver, monitoring',
+    'controller/armed', BOOL,
     'whether the controller commands: the stepper driver follows commands only while it is '
-    'true', rate='on change', qos='latched')
+    'true', rate='on change', others='monitoring')
 CLOCK_TOPIC = Topic(
-    '/clock', CLOCK, 'plant_sim (lock-step)', 'every loop node (use_sim_time)',
-    'simulated time: the stamp of the current sample', rate='every 5 ms of simulated time',
-    qos='clock')
+    '/clock', CLOCK, 'simulated time (lock-step): the stamp of the current sample',
+    rate='every 5 ms of simulated time')
 DIAGNOSTICS = Topic(
-    '/diagnostics', DIAGNOSTIC_ARRAY, 'every node', 'recorder, monitoring, '
-    'diagnostic_aggregator',
+    '/diagnostics', DIAGNOSTIC_ARRAY,
     'one DiagnosticStatus per node, named "<node>: <task>": loop rate, latency, rejected and '
     'dropped counts, armed / tripped / watchdog state (docs/diagnostics.md)',
-    rate='every diagnostics_period_s, and at once on a safety event', qos='diagnostics')
+    rate='every diagnostics_period_s, and at once on a safety event',
+    others='monitoring, diagnostic_aggregator')
 RECORDER_PROGRESS = Topic(
-    'recorder/progress', INT64, 'recorder (lock-step)', 'plant_sim',
+    'recorder/progress', INT64,
     'stamp (ns) of the newest encoder sample in the bag (-1 before the first), every 100 '
     'samples: a lock-step plant keeps at most 0.5 s of samples ahead of it, so a recorder '
-    'in a process of its own loses nothing', rate='every 100 samples', qos='latched')
+    'in a process of its own loses nothing', rate='every 100 samples')
 PUSH = Topic(
-    'push', FLOAT64, 'a test or an operator', 'plant_sim',
+    'push', FLOAT64,
     'simulation only: a push on the pendulum, data = change of theta_dot (rad/s), applied '
-    'before the next sample', rate='on demand', qos='input')
+    'before the next sample', rate='on demand', others='a test or an operator')
+TRANSITION_EVENT = Topic(
+    'rig_bridge/transition_event', 'lifecycle_msgs/msg/TransitionEvent',
+    "the bridge's lifecycle transitions (every lifecycle node publishes them)",
+    rate='on a transition', others='launch, monitoring')
 
 LOOP_TOPICS = (ENCODER_COUNTS, JOINT_POSITIONS, STATE_ESTIMATE, COMMAND, STEPPER_COMMAND,
                APPLIED_ACCELERATION, DISTURBANCE, TRUE_STATE)
 """Every per-sample topic, in loop order (recorded at the sample rate)."""
-ALL_TOPICS = (*LOOP_TOPICS, ARMED, CLOCK_TOPIC, DIAGNOSTICS, RECORDER_PROGRESS, PUSH)
+ALL_TOPICS = (*LOOP_TOPICS, SURFACE, ARMED, CLOCK_TOPIC, DIAGNOSTICS, RECORDER_PROGRESS, PUSH,
+              TRANSITION_EVENT)
 
 
 class Service(NamedTuple):
-    """One service of the graph (names relative to the node namespace)."""
+    """One service of the graph: its name relative to the namespace, ``<node>/<service>``."""
 
     name: str
     srvtype: str
-    server: str
     content: str
 
+    @property
+    def local_name(self) -> str:
+        """The name its node serves it under (``~/arm`` for ``controller/arm``)."""
+        return '~/' + self.name.split('/', 1)[1]
 
-ARM = Service('controller/arm', TRIGGER, 'controller (~/arm)',
+
+ARM = Service('controller/arm', TRIGGER,
               'arm the controller; succeeds only from a safe state (upright, slow pendulum, '
               'slow cart inside the rail, fresh state estimate), otherwise says why not')
-DISARM = Service('controller/disarm', TRIGGER, 'controller (~/disarm)',
+DISARM = Service('controller/disarm', TRIGGER,
                  'disarm the controller: it stops commanding and the stepper ramps to a stop')
-ZERO_CART = Service('encoder_driver/zero_cart', TRIGGER, 'encoder_driver (~/zero_cart)',
+ZERO_CART = Service('encoder_driver/zero_cart', TRIGGER,
                    'the cart stands at home now: encoder.cart_zero_counts becomes its count '
                    '(refused before 0.5 s of samples or while the cart moves)')
 ZERO_PENDULUM_HANGING = Service(
-    'encoder_driver/zero_pendulum_hanging', TRIGGER, 'encoder_driver (~/zero_pendulum_hanging)',
+    'encoder_driver/zero_pendulum_hanging', TRIGGER,
     'the pendulum hangs at rest now: encoder.pendulum_upright_counts becomes its count plus '
     'half a revolution (refused while it swings)')
 BRIDGE_LIFECYCLE = Service(
-    'rig_bridge/change_state', 'lifecycle_msgs/srv/ChangeState', 'rig_bridge (~/change_state)',
+    'rig_bridge/change_state', 'lifecycle_msgs/srv/ChangeState',
     'configure (open the port, identify and configure the device), activate (arm), '
     'deactivate (disarm), cleanup (close the port), shutdown; with ~/get_state, '
     '~/get_available_states, ~/get_available_transitions and ~/get_transition_graph as every '
     'lifecycle node has them (docs/rig.md)')
+LIFECYCLE_SERVICES = ('change_state', 'get_state', 'get_available_states',
+                      'get_available_transitions', 'get_transition_graph')
+"""The services every lifecycle node serves (``BRIDGE_LIFECYCLE`` stands for them)."""
 SERVICES = (ARM, DISARM, ZERO_CART, ZERO_PENDULUM_HANGING, BRIDGE_LIFECYCLE)
 """The graph's own services, besides the parameter services every node has."""
 

@@ -11,14 +11,23 @@ changes within a topic (same frame_id, joint names and array lengths), so:
   remembered offsets. A message of another layout is parsed in full and becomes the
   remembered one, so any well-formed message is read correctly, from any publisher.
 - :class:`Template` holds one serialised message and patches a new stamp and values into
-  a copy of it at their offsets: the bytes rclpy would have produced for that message.
+  a copy of it at their offsets: the bytes rosbags' ``serialize_cdr`` makes of that
+  message.
 
 Alignment follows CDR (XCDR1) as ROS 2 writes it: offsets are relative to the end of the
-4-byte encapsulation header, an empty float64 sequence is not padded, padding bytes may
-hold garbage (Fast-CDR does not clear them) and the buffer may carry trailing bytes:
-rclpy 9 serialises ``JointState`` with an empty ``velocity``/``effort`` into 8 bytes more
-than its content, which rosbags 0.11's deserialiser rejects ("CDR message size
-mismatch"); the parser accepts up to :data:`MAX_TRAILING_BYTES`.
+4-byte encapsulation header, and an empty sequence has no elements, so nothing aligns
+them. Messages from other senders may hold garbage in their padding and carry bytes
+after the content; the parser accepts up to :data:`MAX_TRAILING_BYTES`. rclpy's
+``serialize_message`` does both: its buffer is uninitialised, and rmw_fastrtps'
+``rmw_serialize`` (rmw_fastrtps_cpp/src/rmw_serialize.cpp) returns as many bytes as
+rosidl_typesupport_fastrtps' ``get_serialized_size`` estimates, which counts an 8-byte
+alignment of an empty float64 sequence's elements that Fast-CDR does not write (as
+Fast-DDS-Gen's generated size does, eProsima/Fast-DDS-Gen#17): a ``JointState`` with an
+empty ``velocity`` or ``effort`` gains 4 to 12 bytes. rosbags'
+``Typestore.deserialize_cdr`` rejects more than 3 ("CDR message size mismatch"), so
+:class:`Template` writes :func:`canonical_cdr`: the content only, padding zeroed, as
+rosbags' ``serialize_cdr`` makes it and as long as a typed publisher sends it
+(docs/bags.md, "Message bytes").
 """
 
 from __future__ import annotations
@@ -40,7 +49,8 @@ JOINT_STATE_FIELDS = ('position', 'velocity', 'effort')
 ACCEL_FIELDS = ('linear', 'angular')
 AXES = ('x', 'y', 'z')
 MAX_TRAILING_BYTES = 15
-"""Bytes after the content that are tolerated (alignment padding of the sender)."""
+"""Bytes after the content that are tolerated (rclpy's ``serialize_message`` adds up to
+12 to a JointState: module docstring)."""
 
 _ENCAPSULATION = {b'\x00\x00': '>', b'\x00\x01': '<'}
 _STAMP = {'<': struct.Struct('<iI'), '>': struct.Struct('>iI')}
@@ -65,6 +75,11 @@ class ParsedMessage:
         encapsulation header); every message with equal bytes there has equal offsets.
     byte_order : str
         ``'<'`` (CDR_LE) or ``'>'`` (CDR_BE).
+    size : int
+        Bytes up to the end of the last field, the encapsulation header included (any
+        after it are the sender's: module docstring).
+    padding : tuple of (int, int)
+        Byte ranges [start, stop) of alignment padding inside the content.
     """
 
     stamp_ns: int
@@ -73,6 +88,8 @@ class ParsedMessage:
     offsets: dict[str, tuple[int, int]]
     structural: tuple[tuple[int, int], ...]
     byte_order: str
+    size: int
+    padding: tuple[tuple[int, int], ...]
 
 
 class _Cursor:
@@ -89,6 +106,7 @@ class _Cursor:
         self.order = order
         self.pos = 4
         self.structural: list[tuple[int, int]] = [(0, 4)]
+        self.padding: list[tuple[int, int]] = []
 
     def _need(self, size: int) -> None:
         if self.pos + size > len(self.buf):
@@ -97,7 +115,10 @@ class _Cursor:
             raise MessageError(msg)
 
     def align(self, size: int) -> None:
-        self.pos += (-(self.pos - 4)) % size
+        skip = (-(self.pos - 4)) % size
+        if skip:
+            self.padding.append((self.pos, self.pos + skip))
+            self.pos += skip
 
     def uint32(self, structural: bool = True) -> int:
         self.align(4)
@@ -182,7 +203,28 @@ def parse_message(buf: bytes | memoryview, msgtype: str) -> ParsedMessage:
         msg = f'no decoder for {msgtype}; decodable: {", ".join(DECODABLE_TYPES)}'
         raise MessageError(msg)
     cur.finish()
-    return ParsedMessage(stamp, names, values, offsets, tuple(cur.structural), cur.order)
+    return ParsedMessage(stamp, names, values, offsets, tuple(cur.structural), cur.order,
+                         cur.pos, tuple(cur.padding))
+
+
+def canonical_cdr(buf: bytes | memoryview, msgtype: str) -> bytes:
+    """A JointState or AccelStamped message without trailing bytes, its padding zeroed.
+
+    The bytes rosbags' ``serialize_cdr`` makes of the same message, as long as what a
+    typed publisher puts on the wire (rmw_fastrtps sends the length Fast-CDR wrote);
+    rosbags' ``deserialize_cdr`` reads it where it rejects the bytes of rclpy's
+    ``serialize_message`` (module docstring).
+
+    Raises
+    ------
+    MessageError
+        If the bytes are not a well-formed message of ``msgtype``.
+    """
+    parsed = parse_message(buf, msgtype)
+    data = bytearray(buf[:parsed.size])
+    for start, stop in parsed.padding:
+        data[start:stop] = bytes(stop - start)
+    return bytes(data)
 
 
 def leading_stamp_ns(buf: bytes | memoryview) -> int:
@@ -300,15 +342,17 @@ class LayoutReader:
 class Template:
     """One serialised message whose stamp and numbers are patched per sample.
 
-    ``serialized``: the message as rclpy serialises it (``serialize_message``), with the
-    frame_id, joint names and array lengths every message of the topic carries.
-    ``fields``: the fields :meth:`fill` writes, in order (JointState: ``'position'``,
-    ``'velocity'``; AccelStamped: ``'linear'`` writes x only, y and z stay as serialised).
+    ``serialized``: the message serialised (e.g. by rclpy's ``serialize_message``), with
+    the frame_id, joint names and array lengths every message of the topic carries; the
+    template keeps its :func:`canonical_cdr` bytes. ``fields``: the fields :meth:`fill`
+    writes, in order (JointState: ``'position'``, ``'velocity'``; AccelStamped:
+    ``'linear'`` writes x only, y and z stay as serialised).
     """
 
     def __init__(self, serialized: bytes, msgtype: str, fields: tuple[str, ...]) -> None:
-        parsed = parse_message(serialized, msgtype)
-        self._buf = bytearray(serialized)
+        canonical = canonical_cdr(serialized, msgtype)
+        parsed = parse_message(canonical, msgtype)
+        self._buf = bytearray(canonical)
         self._stamp = _STAMP[parsed.byte_order]
         self.names = parsed.names
         spans = []

@@ -13,7 +13,7 @@ import pytest
 
 from cip_ros.core.config import SafetyConfig, StepperConfig
 from cip_ros.core.health import Health
-from cip_ros.core.safety import CommandGate, CommandWatchdog, RailGuard
+from cip_ros.core.safety import CommandGate, CommandWatchdog, RailGuard, SinglePublisher
 from cip_ros.core.stepper import CartDrive, driver_status
 
 DT = 0.001
@@ -48,15 +48,14 @@ def test_in_lockstep_the_watchdog_is_off_and_waits_for_the_first_command() -> No
         ('watchdog', 'off (lockstep)'), ('watchdog_stops', 0), ('command_age_ms', 'n/a'),
         ('command_gap_max_ms', 'n/a'), ('position_m', 0.0), ('velocity_m_s', 0.0),
         ('position_referenced', False), ('rereferences', 0), ('controller_armed', False),
-        ('commanders', 0), ('refused_commands', 0), ('rail_brake_samples', 0),
-        ('limited_samples', 0), ('dropped_samples', 0)]
+        ('refused_commands', 0), ('rail_brake_samples', 0), ('limited_samples', 0),
+        ('dropped_samples', 0)]
 
 
 def test_every_value_comes_from_its_own_counter() -> None:
     drive, gate = _drive(), CommandGate(100)
     drive.reference(0.125)
     _counted(drive, gate)
-    gate.publishers(1, TOPIC)
     watchdog = CommandWatchdog(0.02, DT, 0.005)
     watchdog.fed(1_000_000)
     watchdog.fed(4_000_000)  # a gap of 3 ms
@@ -72,7 +71,7 @@ def test_every_value_comes_from_its_own_counter() -> None:
         'command_gap_max_ms': pytest.approx(3.0, abs=1e-9),
         'position_m': pytest.approx(0.125, abs=1e-15), 'velocity_m_s': 0.25,
         'position_referenced': True, 'rereferences': 3, 'controller_armed': True,
-        'commanders': 1, 'refused_commands': 5, 'rail_brake_samples': 7,
+        'refused_commands': 5, 'rail_brake_samples': 7,
         'limited_samples': 11, 'dropped_samples': 0}
     # The gap is the longest since the last report: the next one starts again from 0.
     again = _values(driver_status(gate, drive, watchdog, 14_000_000, True)[2])
@@ -114,8 +113,10 @@ def test_silence_ramps_then_stops_and_says_so(referenced: bool) -> None:
 def test_a_second_commander_is_an_error_whatever_the_watchdog_says(
         watchdog_state: str) -> None:
     drive, gate = _drive(), CommandGate(100)
-    gate.publishers(2, TOPIC)
-    assert gate.refusing is not None
+    watch = SinglePublisher(TOPIC)
+    assert watch.count(1) is None and watch.contested is None
+    assert watch.count(2) == 'contested' and watch.count(3) is None
+    gate.refuse(watch.contested or '')  # the node's safe state
     watchdog = CommandWatchdog(0.02, DT, 0.005)
     watchdog.fed(1_000_000)
     if watchdog_state != 'ok':
@@ -126,4 +127,4 @@ def test_a_second_commander_is_an_error_whatever_the_watchdog_says(
     assert level is Health.ERROR
     assert message == f'following no command: {gate.refusing}'
     assert message.startswith('following no command: 2 publishers on /cip/stepper/command')
-    assert _values(pairs)['commanders'] == 2
+    assert watch.count(1) == 'cleared' and watch.contested is None

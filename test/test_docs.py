@@ -7,6 +7,7 @@ import re
 
 import pytest
 
+from cip_ros.programs import PROGRAMS
 from cip_ros.tools.reference import PAGES, stale
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -18,7 +19,8 @@ LINK = re.compile(r'\]\(([^)#\s]+)(?:#[^)]*)?\)')
 def test_generated_pages_match_the_code() -> None:
     assert stale() == [], 'run `reference` (cip_ros.tools.reference) and commit the result'
     assert set(PAGES) == {'docs/parameters.md', 'docs/topics.md', 'config/cip_ros.yaml',
-                          'config/sros2_policy.xml'}
+                          'config/sros2_policy.xml', 'layouts/cip_ros.xml',
+                          'layouts/cip_ros.foxglove.json'}
 
 
 def test_readme_is_a_newcomers_page() -> None:
@@ -26,8 +28,7 @@ def test_readme_is_a_newcomers_page() -> None:
 
 
 def test_every_executable_is_in_the_readme() -> None:
-    setup = (ROOT / 'setup.py').read_text()
-    executables = re.findall(r"^\s+'(\w+)': 'cip_ros\.", setup, flags=re.M)
+    executables = list(PROGRAMS)
     assert len(executables) >= 12
     for name in executables:
         assert f'| `{name}` |' in README, name

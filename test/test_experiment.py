@@ -64,6 +64,8 @@ def _results_without_paths(out: Path) -> str:
     results = json.loads((out / 'results.json').read_text())
     for run in results.values():
         run['graph'].pop('path')
+        # What the run read, with the paths of its files: not a result.
+        run['graph'].get('metadata', {}).pop('parameter_files', None)
     return json.dumps(results, sort_keys=True)
 
 
@@ -151,4 +153,4 @@ def test_recorder_process_leaves_a_complete_bag_on_sigterm(tmp_path: Path) -> No
     assert (bag / 'metadata.yaml').is_file()
     run = load_run(bag)
     for topic in LOOP_TOPICS:
-        assert run.series(topic).count == 2001, topic.name
+        assert run.series(topic).count == 2001, (topic.name, graph.stderr[-2000:])

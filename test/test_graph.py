@@ -36,6 +36,7 @@ from cip_ros.core.design import design_sliding_surface
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
+from cip_ros.programs import PROGRAMS
 
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
 
@@ -53,6 +54,15 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     return ws / 'install'
+
+
+def test_every_installed_path_the_docs_name_is_installed(colcon_install: Path) -> None:
+    named = set()
+    for page in [ROOT / 'README.md', *sorted((ROOT / 'docs').glob('*.md'))]:
+        named |= set(re.findall(r'share/cip_ros/([\w./-]+\w)', page.read_text()))
+    assert len(named) >= 6, named
+    share = colcon_install / 'cip_ros' / 'share' / 'cip_ros'
+    assert not {p for p in named if not (share / p).exists()}, named
 
 
 def ros2_run(install: Path, executable: str, args: list[str], domain_id: int,
@@ -200,8 +210,8 @@ def test_bad_parameter_file_exits_nonzero_with_reason(tmp_path: Path) -> None:
 
 def test_every_node_of_the_graph_is_an_installed_executable() -> None:
     setup = (ROOT / 'setup.py').read_text()
-    installed = set(re.findall(r"^\s+'(\w+)': 'cip_ros\.", setup, flags=re.M))
+    assert "f'{name} = cip_ros.programs:{name}' for name in EXECUTABLES" in setup
     for rig in (False, True):
         for node in describe(GraphArguments(sim=not rig, record=True)):
-            assert node.executable in installed, node.executable
-            assert f"'{node.executable}': '{node.node_class.split(':')[0]}:main'" in setup
+            assert PROGRAMS.get(node.executable) == f"{node.node_class.split(':')[0]}:main", \
+                node.executable

@@ -57,6 +57,7 @@ from cip_ros.nodes.state_estimator import StateEstimator
 from cip_ros.nodes.stepper_driver import StepperDriverNode
 
 BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[1]
 CLASSES: dict[str, type[CipNode]] = {
     'plant_sim': PlantSim, 'encoder_driver': EncoderDriver, 'state_estimator': StateEstimator,
     'controller': ControllerNode, 'stepper_driver': StepperDriverNode, 'recorder': Recorder}
@@ -81,6 +82,28 @@ NUMERIC = [s for s in ALL_SPECS.values() if s.kind in ('double', 'integer', 'dou
 def context() -> Iterator[Any]:
     with ros_context(private_domain_id()) as ctx:
         yield ctx
+
+
+@pytest.mark.parametrize('name', sorted(CLASSES))
+def test_the_parameters_page_says_what_each_running_node_takes(
+        name: str, context: Any, tmp_path: Path) -> None:
+    """docs/parameters.md's "runtime" against each node: its descriptors and a change."""
+    page = (ROOT / 'docs' / 'parameters.md').read_text()
+    line = next(x for x in page.splitlines() if x.startswith(f'- **{name}**'))
+    overrides = [Parameter('recorder.bag_path', value=str(tmp_path / 'b'))] \
+        if name == 'recorder' else []
+    node = CLASSES[name](context=context, namespace='/cip', parameter_overrides=overrides)
+    try:
+        live = line.split('changes taken at run time: ')[1].split('; read-only: ')[0]
+        for spec in (s for s in ALL_SPECS.values() if name in s.nodes):
+            descriptor = node.describe_parameter(spec.name)
+            assert descriptor.read_only == (f'`{spec.name}`' not in live), spec.name
+        if name == 'plant_sim':  # changes the page used to list as taken
+            for key in ('safety.end_stop_m', 'safety.stall_timeout_s', 'plant.gravity_m_s2'):
+                value = node.get_parameter(key).value
+                assert not node.set_parameters([Parameter(key, value=value)])[0].successful
+    finally:
+        node.destroy_node()
 
 
 @pytest.mark.parametrize('spec', NUMERIC, ids=[s.name for s in NUMERIC])
@@ -239,7 +262,7 @@ def test_a_second_commander_is_refused_and_the_cart_stops() -> None:
     assert refused_after < 0.5, refused_after
     assert still, 'the cart moved again without a re-arm'
     assert report is not None and report.level.name == 'ERROR'
-    assert 'second commander' in report.message
+    assert '2 publishers on /cip/command' in report.message
     # The foreign 15 m/s^2 never drove the cart: it never reached the soft limit.
     truth = np.array([v for _, v in sorted(probe.truth.items())])
     assert np.max(np.abs(truth[:, 0])) < 0.45
@@ -353,6 +376,75 @@ def test_parameters_no_node_declares_are_named(tmp_path: Path) -> None:
     assert "'k_sww'" in out and 'did you mean k_sw' in out
 
 
+@pytest.mark.parametrize(('block', 'shown'), [
+    ('/other_ns/controller', "block '/other_ns/controller'"),
+    ('controller', "block 'controller (read as /controller)'"),
+    ('/cip/*/controller', "block '/cip/*/controller'"),
+])
+def test_blocks_no_node_of_the_graph_reads_are_named_once(tmp_path: Path, block: str,
+                                                          shown: str) -> None:
+    """Another namespace, a relative name (rcl reads it from the root), a wrong level."""
+    path = tmp_path / 'blocks.yaml'
+    path.write_text(f'{block}:\n  ros__parameters:\n    alpha: 0.5\n'
+                    '/cip/controller:\n  ros__parameters:\n    k_sw: 2.0\n')
+    out = subprocess.run([str(BIN / 'sim_graph'), '--ros-args', '--params-file', str(path),
+                          '-p', 'sim.duration_s:=0.2'], env=ros_env(private_domain_id()),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    warned = [line for line in out.stderr.splitlines() if 'names no cip_ros node' in line]
+    assert len(warned) == 1 and shown in warned[0], out.stderr[-3000:]
+    assert 'alpha = 0.7' in out.stderr  # the block's alpha was not taken
+
+
+def test_a_recorder_bag_path_that_exists_is_one_line(tmp_path: Path) -> None:
+    (tmp_path / 'bag').mkdir()
+    out = subprocess.run([str(BIN / 'recorder'), '--ros-args', '-p',
+                          f'recorder.bag_path:={tmp_path / "bag"}'],
+                         env=ros_env(private_domain_id()), capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 1, out.stderr
+    assert 'Traceback' not in out.stderr + out.stdout
+    fatal = [line for line in out.stderr.splitlines() if 'FATAL' in line]
+    assert len(fatal) == 1 and 'exists already' in fatal[0], out.stderr
+
+
+def test_a_limit_the_present_state_breaks_is_refused_while_armed(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """safety.soft_limit_m below the cart's stopping point, on a balancing lock-step graph.
+
+    The controller and the stepper driver refuse it with the value, the state and the
+    limit; a limit the state keeps is taken; the pendulum stays up.
+    """
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    nodes: list[Node] = []
+    results: dict[str, list[Any]] = {}
+
+    def change(probe: Probe, n: int, u: float) -> None:
+        if n != 300:
+            return
+        for node in (nodes[3], nodes[4]):  # controller, stepper driver
+            tight = node.set_parameters([Parameter('safety.soft_limit_m', value=0.001)])[0]
+            loose = node.set_parameters([Parameter('safety.soft_limit_m', value=0.44)])[0]
+            results[node.get_name()] = [tight, loose,
+                                        node.get_parameter('safety.soft_limit_m').value]
+
+    code = spin_nodes(compose(GraphArguments(), [lambda: Probe(on_command=change)], nodes),
+                      ['--ros-args', '-p', 'sim.wait_for_subscribers:=2',
+                       '-p', 'sim.duration_s:=2.0'], until=plant_finished)
+    assert code == 0
+    assert set(results) == {'controller', 'stepper_driver'}
+    for name, (tight, loose, value) in results.items():
+        assert not tight.successful, name
+        assert 'refused while' in tight.reason and 'armed' in tight.reason, tight.reason
+        assert 'x = ' in tight.reason and 'safety.soft_limit_m = +-0.001 m' in tight.reason
+        assert loose.successful, (name, loose.reason)
+        assert value == 0.44
+    probe = nodes[5]
+    assert isinstance(probe, Probe)
+    _, truth, _ = probe.arrays()
+    assert len(truth) == 2001 and np.max(np.abs(truth[-300:, 2])) < 0.1
+
+
 def _recorded_run(tmp_path: Path, gaps: list[float]) -> tuple[subprocess.CompletedProcess[str],
                                                                Path]:
     bag = tmp_path / 'bag'
@@ -377,11 +469,10 @@ def _recorded_run(tmp_path: Path, gaps: list[float]) -> tuple[subprocess.Complet
     return subprocess.CompletedProcess(proc.args, proc.returncode, ''.join(out) + rest), bag
 
 
-@pytest.mark.parametrize('gaps', [[0.0], [0.015, 0.0], [0.05, 0.0]],
-                         ids=['one', 'two_15ms', 'two_50ms'])
-def test_signals_stop_cleanly_and_keep_the_bag(tmp_path: Path, gaps: list[float]) -> None:
+def test_a_signal_stops_cleanly_and_keeps_the_bag(tmp_path: Path) -> None:
+    """One signal (a second one ends the process at once: test_stops.py)."""
     from cip_ros.analysis import load_run
-    result, bag = _recorded_run(tmp_path, gaps)
+    result, bag = _recorded_run(tmp_path, [0.0])
     assert result.returncode == 0, result.stdout[-3000:]
     assert 'FATAL' not in result.stdout and 'Traceback' not in result.stdout
     assert (bag / 'metadata.yaml').is_file()

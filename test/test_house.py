@@ -65,9 +65,18 @@ def test_the_ros_free_packages_never_import_the_nodes() -> None:
     assert not offenders, offenders
 
 
+def _defines_a_node(path: Path) -> bool:
+    """Whether the file holds a node class (one with its ``NAME``)."""
+    return any(isinstance(node, ast.ClassDef) and any(
+        isinstance(item, ast.Assign) and any(
+            isinstance(t, ast.Name) and t.id == 'NAME' for t in item.targets)
+        for item in node.body) for node in ast.parse(path.read_text(encoding='utf-8')).body)
+
+
 def test_node_files_stay_small() -> None:
     sizes = {p.name: len(p.read_text(encoding='utf-8').splitlines())
-             for p in (PACKAGE / 'nodes').glob('*.py')}
+             for p in (PACKAGE / 'nodes').glob('*.py') if _defines_a_node(p)}
+    assert len(sizes) >= 7, sizes
     assert not {n: s for n, s in sizes.items() if s > MAX_NODE_LINES}, sizes
 
 

@@ -150,6 +150,42 @@ def test_rviz_adds_robot_state_publisher_with_the_urdf(launching: types.ModuleTy
     assert any(a.kwargs.get('package') == 'rviz2' for a in actions)
 
 
+@pytest.mark.parametrize(('given', 'sim_time'), [
+    ({}, True),  # the file's mode: lockstep
+    ({'mode': 'realtime'}, False), ({'mode': 'lockstep'}, True)])
+def test_rviz_and_robot_state_publisher_follow_the_graphs_clock(
+        launching: types.ModuleType, given: dict[str, str], sim_time: bool) -> None:
+    actions = _resolve(launching.launch_description(False), rviz='true',
+                       params_file=str(ROOT / 'config' / 'cip_ros.yaml'), **given)
+    for package in ('robot_state_publisher', 'rviz2'):
+        action = next(a for a in actions if a.kwargs.get('package') == package)
+        assert action.kwargs['parameters'][0]['use_sim_time'] is sim_time, package
+    rig = _resolve(launching.launch_description(True), rviz='true',
+                   params_file=str(ROOT / 'config' / 'cip_ros.yaml'))
+    rviz = next(a for a in rig if a.kwargs.get('package') == 'rviz2')
+    assert rviz.kwargs['parameters'][0]['use_sim_time'] is False  # a rig: wall clock
+
+
+def test_a_namespace_moves_every_node_and_the_rviz_topics(launching: types.ModuleType) -> None:
+    actions = _resolve(launching.launch_description(False), rviz='true', record='true',
+                       namespace='/rig2')
+    for action in actions:
+        if type(action).__name__ in ('Node', 'LifecycleNode'):
+            assert action.kwargs['namespace'] == '/rig2', action.kwargs.get('name')
+    rviz = next(a for a in actions if a.kwargs.get('package') == 'rviz2')
+    config = Path(rviz.kwargs['arguments'][1]).read_text()
+    assert '/rig2/robot_description' in config and '/cip/' not in config
+
+
+def test_any_parameter_can_be_given_by_a_file_or_ros_args(launching: types.ModuleType) -> None:
+    nodes = _nodes(_resolve(launching.launch_description(False), params_file='base.yaml',
+                            overrides_file='mine.yaml', alpha='0.3',
+                            ros_args='-p k_sw:=2.0 --log-level debug'))
+    for node in nodes.values():
+        assert node.kwargs['parameters'] == ['base.yaml', 'mine.yaml', {'alpha': 0.3}]
+        assert node.kwargs['ros_arguments'] == ['-p', 'k_sw:=2.0', '--log-level', 'debug']
+
+
 @pytest.mark.parametrize(('name', 'rig'), [('cip_ros.launch.py', False), ('rig.launch.py', True)])
 def test_the_launch_files_are_the_thin_wrappers(launching: types.ModuleType, name: str,
                                                 rig: bool) -> None:

@@ -15,6 +15,7 @@ import importlib.metadata
 import math
 from pathlib import Path
 import re
+import subprocess
 import sys
 import xml.etree.ElementTree as ET
 
@@ -49,6 +50,7 @@ MODULE_KEYS: dict[str, tuple[str, str]] = {
     'rosbags': ('python3-rosbags-pip', PYTHON_YAML),  # pip rosbags
     'mcap_ros2': ('mcap-ros2-support', PYTHON_YAML),  # pip mcap-ros2-support
     'cobs': ('python-cobs-pip', PYTHON_YAML),  # pip cobs
+    'crcmod': ('python3-crcmod', PYTHON_YAML),  # apt python3-crcmod (the tests' CRC)
     # No key of their own; installed as requirements of the distribution named in REQUIRED_BY.
     'mcap': ('mcap-ros2-support', PYTHON_YAML),
     'zstandard': ('mcap-ros2-support', PYTHON_YAML),  # through mcap
@@ -61,9 +63,6 @@ REQUIRED_BY = {'mcap': ('mcap-ros2-support', 'mcap'),
 """Module: (distribution with a key, its requirement that provides the module)."""
 
 WITHOUT_KEY = {
-    'crc': 'PyPI crc has no rosdep key; keyed alternatives: python3-crcmod (apt; '
-           'crcmod.predefined "crc-ccitt-false" is CRC-16/IBM-3740), python-crccheck-pip, '
-           'or the standard library binascii.crc_hqx alone',
     'dask': 'PyPI dask has no rosdep key (Ubuntu has python3-dask, unkeyed); keyed: '
             'python3-joblib, python-pathos-pip, or concurrent.futures',
     'distributed': 'PyPI distributed has no rosdep key (Ubuntu has python3-distributed, '
@@ -90,6 +89,7 @@ AWAITING_USER: dict[str, str] = {}
 TEST_KEYS = {
     'python3-pytest': ('pytest.ini', '[pytest]'),
     'python3-pytest-timeout': ('pytest.ini', 'timeout ='),
+    'python3-crcmod': ('test/test_device_codec.py', 'import crcmod'),
     'python3-ruff-pip': ('test/test_lint.py', "'ruff'"),
     'python3-mypy': ('test/test_lint.py', "'mypy'"),
     'python3-types-pyyaml': ('mypy.ini', 'strict = True'),
@@ -480,3 +480,36 @@ def test_analyzer_file_is_a_parameter_file_of_the_aggregator_node() -> None:
     # aggregator_node is a node named "analyzers" in the root namespace.
     assert list(config) == ['analyzers']
     assert list(config['analyzers']) == ['ros__parameters']
+
+
+# The release path: what the loop nodes need, and a missing dependency's message.
+
+LOOP_NODE_MODULES = ('cip_ros.nodes.plant_sim', 'cip_ros.nodes.encoder_driver',
+                     'cip_ros.nodes.state_estimator', 'cip_ros.nodes.controller',
+                     'cip_ros.nodes.stepper_driver', 'cip_ros.nodes.rig_bridge',
+                     'cip_ros.nodes.sim_graph', 'cip_ros.nodes.rig_graph')
+ANALYSIS_ONLY = ('rosbags', 'mcap', 'mcap_ros2', 'dask', 'distributed', 'crcmod')
+"""Packages the loop nodes never import (recording, analysis, studies, tests). matplotlib
+is not one: python-control imports it (control/timeplot.py), so the controller does."""
+
+
+def test_the_loop_nodes_import_no_analysis_package() -> None:
+    code = ('import importlib, sys\n'
+            f'for name in {LOOP_NODE_MODULES!r}:\n'
+            '    importlib.import_module(name)\n'
+            f'print(sorted(m for m in {ANALYSIS_ONLY!r} if m in sys.modules))')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == '[]', out.stdout
+
+
+def test_a_missing_dependency_is_one_line_naming_the_package_and_its_key() -> None:
+    code = ("import sys\nsys.modules['rosbags'] = None\n"
+            "from cip_ros.programs import program\nsys.exit(program('analyze')())")
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 1 and 'Traceback' not in out.stderr, out.stderr
+    assert out.stderr.strip().splitlines() == [
+        '[FATAL] analyze needs the Python package rosbags, which is not installed: rosdep '
+        'install --from-paths src (key python3-rosbags-pip), or pip install rosbags']

@@ -612,7 +612,7 @@ def _trace(probe: FaultProbe) -> str:
 
 @pytest.fixture(scope='module')
 def faults_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
-    """Balance; feed bad messages; reject three parameter changes; kill the controller."""
+    """Balance; reject three parameter changes; kill the controller."""
     return _faults(tmp_path_factory.mktemp('faults'))
 
 
@@ -622,37 +622,6 @@ def _faults(tmp: Path) -> Session:
     with running_graph(tmp, ('controller',), record=bag) as (probe, executor, procs, logs):
         _wait_balanced(probe, executor)
         events['threads'] = {name: thread_names(p.pid) for name, p in procs.items()}
-        # NaN and malformed messages into every consumer of the loop, 10 rounds. (With the
-        # loop publishers' QoS, so the recorder records the injected ones too.) Not into
-        # the stepper driver: a second publisher on its command topic is a second
-        # commander, which stops the cart (test_a_second_commander_is_refused).
-        pubs = {t: probe.create_publisher(JointState, t, LOOP_PUBLISHER_QOS)
-                for t in ('encoder/counts', 'joint_states', 'state_estimate', 'stepper/command')}
-        accel_pubs = {t: probe.create_publisher(AccelStamped, t, LOOP_PUBLISHER_QOS)
-                      for t in ('stepper/applied_acceleration',)}
-        probe.watch_outputs(True)
-        assert spin_until(executor, lambda: probe.outputs_matched() and all(
-            p.get_subscription_count() >= 2 for p in (*pubs.values(), *accel_pubs.values())),
-            5.0)
-        spin_for(executor, 1.0)  # a diagnostics period: the counts before
-        before = {n: probe.report(n) for n in NODES}
-        injected: list[int] = []
-        enc, jn = ['cart_encoder', 'pendulum_encoder'], ['cart', 'pendulum']
-        for _ in range(10):
-            s = time.time_ns() - 200_000  # fresh; no real sample carries it
-            injected.append(s)
-            pubs['encoder/counts'].publish(joints_cdr(enc, [math.nan, 1.0], stamp_ns=s))
-            pubs['joint_states'].publish(joints_cdr(jn, [0.0], stamp_ns=s))
-            pubs['state_estimate'].publish(joints_cdr(jn, [0.0, math.nan], [0.0, 0.0], s))
-            pubs['stepper/command'].publish(joints_cdr(['wheel'], [0.0], [0.0], s))
-            accel_pubs['stepper/applied_acceleration'].publish(accel_cdr(math.nan, s))
-            spin_for(executor, 0.03)
-        spin_for(executor, 1.2)  # a diagnostics period: the counts after
-        probe.watch_outputs(False)
-        events['injected'] = injected
-        events['rejected_before'] = before
-        events['rejected_after'] = {n: probe.report(n) for n in NODES}
-        events['balanced_after_bad_messages'] = _balanced(probe, 1.5)
         # Three invalid runtime changes, one at a time.
         client = AsyncParameterClient(probe, '/cip/controller')
         assert client.wait_for_services(timeout_sec=10.0)
@@ -684,26 +653,79 @@ def _faults(tmp: Path) -> Session:
     return Session(probe, logs, events, codes)
 
 
-def test_nan_and_malformed_messages_send_no_command(faults_session: Session) -> None:
-    s = faults_session
+CONSUMED = {'encoder/counts': ('/cip/encoder_driver',),
+            'joint_states': ('/cip/state_estimator', '/cip/stepper_driver'),
+            'state_estimate': ('/cip/controller',),
+            'stepper/command': ('/cip/plant_sim',),
+            'stepper/applied_acceleration': ('/cip/state_estimator',)}
+"""The loop topics the intruder publishes on, and the nodes that consume each."""
+
+
+@pytest.fixture(scope='module')
+def intruders_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
+    """Balance, then intruders: NaN and malformed messages on every topic the loop consumes.
+
+    A second publisher on each of them; the loop stops.
+    """
+    tmp = tmp_path_factory.mktemp('intruders')
+    events: dict[str, Any] = {}
+    with running_graph(tmp, ('controller',)) as (probe, executor, procs, logs):
+        _wait_balanced(probe, executor)
+        pubs = {t: probe.create_publisher(AccelStamped if t.endswith('acceleration')
+                                          else JointState, t, LOOP_PUBLISHER_QOS)
+                for t in CONSUMED}
+        probe.watch_outputs(True)
+        assert spin_until(executor, lambda: probe.outputs_matched() and all(
+            p.get_subscription_count() >= 1 for p in pubs.values()), 5.0)
+        injected: list[int] = []
+        enc, jn = ['cart_encoder', 'pendulum_encoder'], ['cart', 'pendulum']
+        events['start_ns'] = time.time_ns()
+        for _ in range(10):
+            s = time.time_ns() - 200_000  # fresh; no real sample carries it
+            injected.append(s)
+            pubs['encoder/counts'].publish(joints_cdr(enc, [math.nan, 1.0], stamp_ns=s))
+            pubs['joint_states'].publish(joints_cdr(jn, [0.0], stamp_ns=s))
+            pubs['state_estimate'].publish(joints_cdr(jn, [0.0, math.nan], [0.0, 0.0], s))
+            pubs['stepper/command'].publish(joints_cdr(['wheel'], [0.0], [0.0], s))
+            pubs['stepper/applied_acceleration'].publish(accel_cdr(math.nan, s))
+            spin_for(executor, 0.03)
+        consumers = {n for names in CONSUMED.values() for n in names}
+
+        def reported() -> bool:
+            return all((r := probe.report(n, events['start_ns'])) is not None
+                       and r.level is Health.ERROR for n in consumers)
+        events['reported'] = spin_until(executor, reported, 5.0)
+        events['stood'] = spin_until(executor, lambda: probe.truth[-1][2] == 0.0, 5.0)
+        probe.watch_outputs(False)
+        events['injected'] = injected
+        events['reports'] = {n: probe.report(n, events['start_ns']) for n in consumers}
+        events['trace'] = _trace(probe)
+    return Session(probe, logs, events, {n: p.returncode for n, p in procs.items()})
+
+
+def test_a_second_publisher_on_any_loop_topic_stops_the_loop_and_none_of_its_samples_counts(
+        intruders_session: Session) -> None:
+    """Every consumer says so in ERROR, naming the topic and the publisher count.
+
+    The intruders' NaN and malformed samples reach nothing downstream; the cart stops.
+    """
+    s = intruders_session
     injected = set(s.events['injected'])
-    # Nothing well-formed went out with an injected stamp, at any stage downstream.
     assert not injected & {c[0] for c in s.probe.commands}
     assert not injected & set(s.probe.pulse_stamps)
     assert not injected & set(s.probe.applied_stamps)
-    assert len(s.probe.pulse_stamps) > RATE_HZ  # the watch saw the loop's outputs
-    assert s.events['balanced_after_bad_messages'], s.events['trace']
-    # Each consumer rejected and counted them. A depth-1 queue lets a real sample that
-    # comes in before a bad one is taken displace it, so not every one is seen (the
-    # in-process test counts them exactly).
-    before, after = s.events['rejected_before'], s.events['rejected_after']
-    for name in (n for n in NODES if n != '/cip/stepper_driver'):
-        counted = int(after[name].value('rejected_messages')) - int(
-            before[name].value('rejected_messages'))
-        per_round = 2 if name == '/cip/state_estimator' else 1
-        assert 1 <= counted <= 10 * per_round, (name, counted)
-    assert 'rejected state estimate' in s.logs['controller']
-    assert 'not finite' in s.logs['controller']
+    assert s.events['reported'], s.events['reports']
+    for topic, names in CONSUMED.items():
+        for name in names:
+            log = s.logs['controller' if name == '/cip/controller' else 'rig']
+            assert f'2 publishers on /cip/{topic}, where only its owner may publish' in log, \
+                (name, topic)
+    for name, report in s.events['reports'].items():
+        assert report is not None and report.level is Health.ERROR, (name, report)
+        assert report.message.startswith('2 publishers on /cip/') or \
+            'fault: 2 publishers on' in report.message or name == '/cip/stepper_driver', report
+    assert s.events['stood'], s.events['trace']
+    assert 'the pulse generator stops the cart' in s.logs['rig']
 
 
 def test_runtime_alpha_and_k_sw_rejections_keep_it_balanced(faults_session: Session) -> None:

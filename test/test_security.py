@@ -1,4 +1,8 @@
-"""The SROS2 policy names what each running node publishes, subscribes to and serves."""
+"""Each node's declaration (cip_ros.graph.interfaces): the running nodes, the policy, the wiring.
+
+What the composed nodes create is compared with their declarations and with the SROS2
+policy made from them; the graphs' inputs with their publishers.
+"""
 
 from __future__ import annotations
 
@@ -11,8 +15,15 @@ import pytest
 from rclpy.node import Node
 from rclpy.task import Future
 
-from cip_ros.graph.description import GraphArguments, INTERFACES
-from cip_ros.graph.security import policy, ROS_PUBLISHED, ROS_SERVICES
+from cip_ros.graph.description import describe, GraphArguments
+from cip_ros.graph.interfaces import INTERFACES, publishers_of
+from cip_ros.graph.security import (
+    policy,
+    ROS_PUBLISHED,
+    ROS_SERVICES,
+    service_names,
+    topic_names,
+)
 from cip_ros.nodes.sim_graph import compose
 from cip_ros.nodes.spin import spin_nodes
 
@@ -47,8 +58,19 @@ def test_the_policy_lists_every_node_of_the_graph() -> None:
     assert '/cip/command' not in profiles['state_estimator']['publish']
 
 
-def test_running_nodes_use_what_the_policy_allows(monkeypatch: pytest.MonkeyPatch,
-                                                  tmp_path: Path) -> None:
+def _declared(node: str) -> dict[str, set[str]]:
+    interfaces = INTERFACES[node]
+    return {'publish': {_absolute(n, node) for n in topic_names(
+                node, tuple(p.topic for p in interfaces.publishes))},
+            'subscribe': {_absolute(n, node) for n in topic_names(
+                node, tuple(s.topic for s in interfaces.subscribes))},
+            'reply': {_absolute(n, node) for n in service_names(node, interfaces)}}
+
+
+@pytest.mark.parametrize('sim', [True, False], ids=['sim_graph', 'rig_graph'])
+def test_running_nodes_create_only_what_they_declare_and_the_policy_allows(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, sim: bool) -> None:
+    """Both composed graphs, recorder included (the rig's bridge unconfigured)."""
     monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
     seen: dict[str, dict[str, set[str]]] = {}
 
@@ -63,13 +85,48 @@ def test_running_nodes_use_what_the_policy_allows(monkeypatch: pytest.MonkeyPatc
         done.set_result(True)
         return done
 
-    graph = GraphArguments(record=True, bag_path=str(tmp_path / 'bag'))
+    graph = GraphArguments(sim=sim, record=True, bag_path=str(tmp_path / 'bag'))
     assert spin_nodes(compose(graph), ['--ros-args'], until=inspect) == 0
+    assert set(seen) == {n.name for n in describe(graph)}
     profiles = _policy_profiles()
     ros_topics = {_absolute(t, '') for t in ROS_PUBLISHED}
     for node, used in seen.items():
-        allowed = profiles[node]
         ros_services = {_absolute(s, node) for s in ROS_SERVICES}
-        assert used['publish'] - ros_topics <= allowed['publish'], node
-        assert used['subscribe'] <= allowed['subscribe'], node
-        assert used['reply'] - ros_services <= allowed['reply'], node
+        own = {'publish': used['publish'] - ros_topics, 'subscribe': used['subscribe'],
+               'reply': used['reply'] - ros_services}
+        declared, allowed = _declared(node), profiles[node]
+        for kind, names in own.items():
+            assert names <= declared[kind], (node, kind, names - declared[kind])
+            assert names <= allowed[kind], (node, kind, names - allowed[kind])
+
+
+@pytest.mark.parametrize('sim', [True, False], ids=['sim_graph', 'rig_graph'])
+def test_every_input_of_a_graph_has_one_publisher_in_it(sim: bool) -> None:
+    """The wiring: each owner-only input of a described graph has its one owner there."""
+    nodes = {n.name for n in describe(GraphArguments(sim=sim, record=True))}
+    for name in nodes:
+        for sub in INTERFACES[name].subscribes:
+            owners = [n for n in publishers_of(sub.topic) if n in nodes]
+            if sub.owner_only:
+                assert len(owners) == 1, (name, sub.topic.name, owners)
+            elif not sub.when:
+                assert owners or sub.topic.others, (name, sub.topic.name)
+
+
+def test_a_node_cannot_create_an_endpoint_it_does_not_declare(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import rclpy
+
+    from cip_ros.nodes.state_estimator import StateEstimator
+    from cip_ros.topics import COMMAND, PUSH
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    rclpy.init()
+    try:
+        node = StateEstimator(namespace=NAMESPACE)
+        with pytest.raises(LookupError, match='does not declare a publisher on command'):
+            node.publisher(COMMAND)
+        with pytest.raises(LookupError, match='does not declare a subscription to push'):
+            node.subscribe(PUSH, lambda msg: None)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()

@@ -167,15 +167,11 @@ def test_without_dask_the_scheduler_path_says_what_is_missing(
 @pytest.mark.parametrize(('argv', 'message'), [
     (['--grid', 'alpah=1'], "unknown parameter 'alpah'"),
     (['nowhere'], "scenario 'nowhere' is not defined"),
-    (['--grid', 'alpha=1.5', '--duration', '0.1'], ''),
+    (['--grid', 'alpha=1.5', '--duration', '0.1'], 'alpha = 1.5 must be < 1'),
     (['--window', '5:1'], 'START < END'),
 ])
 def test_bad_sweeps_exit_2_with_the_reason(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                            argv: list[str], message: str) -> None:
     code = sweep.main([*argv, '--out', str(tmp_path), '--workers', '1'])
-    if not message:  # a value out of range is a row with its error, not a failed sweep
-        assert code == 0
-        assert 'alpha = 1.5 must be < 1' in _table(tmp_path / 'sweep.csv')[0]['error']
-        return
     assert code == 2
     assert message in capsys.readouterr().err

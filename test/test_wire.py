@@ -2,8 +2,10 @@
 
 Every reader result is compared with what ``rclpy.serialization.deserialize_message``
 makes of the same bytes; every writer's bytes must deserialise to the message the
-``*_to_msg`` builder makes (for the DiagnosticArray, one built here field by field, and
-its bytes are rosbags' serialiser's). Malformed input must raise MessageError and nothing else.
+``*_to_msg`` builder makes (for the DiagnosticArray, one built here field by field) and
+be the bytes rosbags' serialiser makes of it: no trailing bytes, padding zeroed.
+Malformed input must raise MessageError and nothing else. test/test_bag_readers.py
+reads the writers' messages with rosbags, mcap-ros2 and rclpy.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import math
 import random
 import struct
+from typing import Any
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -56,7 +59,12 @@ def _values() -> list[float]:
     return [RNG.uniform(-1e3, 1e3) for _ in range(4)]
 
 
-def test_writers_make_what_rclpy_makes() -> None:
+def _rosbags_round_trip(data: bytes, msgtype: str) -> bytes:
+    store = ros_typestore()
+    return bytes(store.serialize_cdr(store.deserialize_cdr(data, msgtype), msgtype))
+
+
+def test_writers_make_what_rclpy_reads_and_rosbags_makes() -> None:
     for _ in range(50):
         stamp = RNG.randrange(0, 2**31 * 10**9)
         x, v, theta, omega = _values()
@@ -74,9 +82,36 @@ def test_writers_make_what_rclpy_makes() -> None:
         ]
         for data, msg, msgtype in cases:
             assert deserialize_message(data, msgtype) == msg
-            assert len(data) == len(serialize_message(msg))
+            name = f'{msgtype.__module__.split(".")[0]}/msg/{msgtype.__name__}'
+            assert data == wire.canonical_cdr(serialize_message(msg), name)
+            assert data == _rosbags_round_trip(data, name)
     clock = conv.ClockOut().write(1_234_567_890_123)
     assert deserialize_message(clock, Clock).clock == conv.ns_to_stamp(1_234_567_890_123)
+    assert clock == _rosbags_round_trip(clock, 'rosgraph_msgs/msg/Clock')
+
+
+def test_canonical_bytes_drop_rclpys_tail_and_zero_the_padding() -> None:
+    # position only: rclpy's serialize_message adds 8 bytes (rmw_fastrtps counts the
+    # alignment of the empty velocity's and effort's elements) and leaves its buffer's
+    # garbage in the padding after frame_id and the names.
+    rclpy_bytes = bytearray(_joint_state(['cart', 'pendulum'], [0.25, -0.5], stamp_ns=9))
+    rclpy_bytes[17:20] = b'\xaa\xbb\xcc'  # frame_id '' is byte 16: padding to 20
+    rclpy_bytes[-3:] = b'\xdd\xee\xff'
+    parsed = wire.parse_message(bytes(rclpy_bytes), wire.JOINT_STATE)
+    assert (len(rclpy_bytes), parsed.size) == (92, 84)
+    assert (17, 20) in parsed.padding
+    exact = wire.canonical_cdr(bytes(rclpy_bytes), wire.JOINT_STATE)
+    assert len(exact) == 84 and all(exact[a:b] == bytes(b - a) for a, b in parsed.padding)
+    assert exact == _rosbags_round_trip(exact, wire.JOINT_STATE)
+    assert deserialize_message(exact, JointState) == deserialize_message(bytes(rclpy_bytes),
+                                                                          JointState)
+    assert conv.PositionsIn().read(exact) == conv.PositionsIn().read(bytes(rclpy_bytes))
+    accel = _accel(1.5, 3)
+    assert wire.parse_message(accel, wire.ACCEL_STAMPED).padding == ((21, 28),)
+    assert wire.canonical_cdr(accel, wire.ACCEL_STAMPED) == _rosbags_round_trip(
+        accel, wire.ACCEL_STAMPED)
+    with pytest.raises(MessageError, match='not a CDR message'):
+        wire.canonical_cdr(b'\x07' + accel[1:], wire.ACCEL_STAMPED)
 
 
 def test_a_writer_reused_leaves_no_trace_of_the_last_sample() -> None:
@@ -160,8 +195,8 @@ def test_malformed_inputs_are_message_errors(reader: object, data: bytes, reason
 
 def test_random_bytes_and_truncations_raise_only_message_errors() -> None:
     good = _joint_state(['cart', 'pendulum'], [0.1, 0.2], [0.3, 0.4], 5)
-    readers = [conv.StateIn(), conv.PositionsIn(), conv.AccelIn(), conv.StepperIn(),
-               conv.CountsIn()]
+    readers: list[Any] = [conv.StateIn(), conv.PositionsIn(), conv.AccelIn(),
+                          conv.StepperIn(), conv.CountsIn()]
     samples = [good[:n] for n in range(len(good))]
     samples += [bytes(RNG.getrandbits(8) for _ in range(RNG.randrange(0, 200)))
                 for _ in range(300)]

@@ -36,6 +36,8 @@ from cip_ros.bags.metadata import (
     TIME_BASE_KEY,
     TIME_BASES,
 )
+from cip_ros.core import config
+from cip_ros.core.errors import ConfigError
 from cip_ros.core.stats import percentile
 from cip_ros.topics import ENCODER_COUNTS, NAMESPACE
 
@@ -70,18 +72,22 @@ class TimeBase:
 
 
 def read_yaml(path: Path) -> Any:
-    """Parsed YAML of ``path``.
+    """Parsed YAML of ``path`` (a bag's metadata.yaml or run.yaml).
 
     Raises
     ------
     BagError
-        If it cannot be read or parsed.
+        If it cannot be read, is not UTF-8 or not YAML (one line naming the file and why).
     """
+    what = 'run metadata' if path.name == METADATA_SIDECAR else 'bag metadata'
     try:
-        return yaml.load(path.read_text(encoding='utf-8'), Loader=_LOADER)
-    except (OSError, yaml.YAMLError) as err:
-        msg = f'cannot read {path}: {err}'
-        raise BagError(msg) from err
+        return config.read_yaml(path, what, _LOADER)
+    except ConfigError as err:
+        raise BagError(str(err)) from err
+
+
+LISTS = ('relative_file_paths', 'topics_with_message_count', 'files')
+"""Entries of rosbag2_bagfile_information that are lists when present."""
 
 
 def read_bag_info(bag: Path) -> dict[str, Any]:
@@ -108,6 +114,15 @@ def read_bag_info(bag: Path) -> dict[str, Any]:
     if not isinstance(info, dict):
         msg = f'{meta} has no rosbag2_bagfile_information mapping'
         raise BagError(msg)
+    for key in LISTS:
+        if info.get(key) is not None and not isinstance(info[key], list):
+            msg = (f'{meta}: rosbag2_bagfile_information.{key} must be a list, not '
+                   f'{type(info[key]).__name__}')
+            raise BagError(msg)
+    custom = info.get('custom_data')
+    if custom is not None and not isinstance(custom, dict):
+        msg = f'{meta}: custom_data must be a mapping, not {type(custom).__name__}'
+        raise BagError(msg)
     return info
 
 
@@ -119,9 +134,12 @@ def run_metadata(bag: Path, info: Mapping[str, Any] | None = None) -> dict[str, 
     if isinstance(custom, dict):
         result.update({str(k): decode_metadata_value(str(v)) for k, v in custom.items()})
     sidecar = bag / METADATA_SIDECAR
-    if sidecar.is_file():
+    if sidecar.exists():
         document = read_yaml(sidecar)
         typed = document.get('custom_data') if isinstance(document, dict) else None
+        if document is not None and not isinstance(typed, dict):
+            msg = f'run metadata {sidecar} must hold a custom_data mapping'
+            raise BagError(msg)
         if isinstance(typed, dict):
             result.update({str(k): v for k, v in typed.items()
                            if v is None or isinstance(v, (str, int, float, bool))})

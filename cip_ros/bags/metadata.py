@@ -27,6 +27,7 @@ from typing import Any
 import yaml
 
 from cip_ros.bags.errors import BagError
+from cip_ros.core.errors import ConfigError
 
 METADATA_VERSION = 9
 """rosbag2 metadata schema version written (rosbag2_storage ``BagMetadata::version``)."""
@@ -275,6 +276,17 @@ def write_metadata_file(bag: Path, info: Mapping[str, Any]) -> None:
     """
     text = yaml.safe_dump({'rosbag2_bagfile_information': dict(info)}, sort_keys=False)
     _write_atomically(bag / METADATA_FILE, text)
+
+
+def parse_run_description(text: str) -> dict[str, Any]:
+    """The run description of ``recorder.metadata_json``; ConfigError if it is no object."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f'recorder.metadata_json = {text!r} is not JSON: {err}') from err
+    if not isinstance(value, Mapping):
+        raise ConfigError(f'recorder.metadata_json = {text!r} must be a JSON object')
+    return dict(value)
 
 
 def write_sidecar(bag: Path, metadata: Mapping[str, MetadataValue]) -> None:

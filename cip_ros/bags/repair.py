@@ -45,6 +45,9 @@ from cip_ros.bags.metadata import (
     MetadataValue,
 )
 from cip_ros.bags.writer import BagWriter, type_hash_of
+from cip_ros.core.config import read_yaml
+from cip_ros.core.errors import ConfigError
+from cip_ros.tools.arguments import check_output_folder
 
 _LOG = logging.getLogger(__name__)
 
@@ -147,47 +150,60 @@ def find_storage_file(src: Path) -> tuple[Path, str]:
     return files[0], 'mcap' if files[0].suffix == '.mcap' else 'sqlite3'
 
 
-def _source_metadata(folder: Path) -> dict[str, MetadataValue]:
-    """Run metadata of the sidecar run.yaml, else of metadata.yaml custom_data."""
+def _read_source_yaml(path: Path, what: str) -> tuple[Any, str | None]:
+    """The parsed YAML of a source's metadata file, or None and the problem in one line.
+
+    A damaged metadata file is what repair completes, not a reason to stop.
+    """
+    try:
+        return read_yaml(path, what, getattr(yaml, 'CSafeLoader', yaml.SafeLoader)), None
+    except ConfigError as err:
+        return None, str(err)
+
+
+def _source_metadata(folder: Path) -> tuple[dict[str, MetadataValue], list[str]]:
+    """Run metadata of the sidecar run.yaml, else of metadata.yaml custom_data.
+
+    Also returns, as a source problem, why a run.yaml that is there could not be used.
+    """
     sidecar = folder / METADATA_SIDECAR
-    for path, key in ((sidecar, 'custom_data'), (folder / 'metadata.yaml', None)):
-        if not path.is_file():
-            continue
-        try:
-            document = yaml.safe_load(path.read_text(encoding='utf-8'))
-        except (OSError, yaml.YAMLError) as err:
-            _LOG.warning('ignoring unreadable %s: %s', path, err)
-            continue
-        if not isinstance(document, dict):
-            continue
-        if key is not None:
-            typed = document.get(key)
-            if isinstance(typed, dict):
-                return {str(k): v for k, v in typed.items()
-                        if v is None or isinstance(v, (str, int, float, bool))}
-        else:
-            info = document.get('rosbag2_bagfile_information') or {}
-            custom = info.get('custom_data') if isinstance(info, dict) else None
-            if isinstance(custom, dict):
-                return {str(k): decode_metadata_value(str(v)) for k, v in custom.items()}
-    return {}
+    unusable = None
+    if sidecar.exists():
+        document, problem = _read_source_yaml(sidecar, 'run metadata')
+        typed = document.get('custom_data') if isinstance(document, dict) else None
+        if isinstance(typed, dict):
+            return {str(k): v for k, v in typed.items()
+                    if v is None or isinstance(v, (str, int, float, bool))}, []
+        unusable = f'an unusable {METADATA_SIDECAR} ({problem or "no custom_data mapping"})'
+    info = _source_info(folder)
+    custom = info.get('custom_data')
+    if isinstance(custom, dict):
+        metadata = {str(k): decode_metadata_value(str(v)) for k, v in custom.items()}
+        return metadata, [f'{unusable}: the run metadata of metadata.yaml taken instead'] \
+            if unusable else []
+    return {}, [f'{unusable}: no run metadata carried over'] if unusable else []
+
+
+def _source_info(folder: Path) -> dict[str, Any]:
+    """rosbag2_bagfile_information of a surviving metadata.yaml, or {}."""
+    path = folder / METADATA_FILE
+    if not path.is_file():
+        return {}
+    document, _ = _read_source_yaml(path, 'bag metadata')
+    info = document.get('rosbag2_bagfile_information') if isinstance(document, dict) else None
+    return info if isinstance(info, dict) else {}
 
 
 def _source_qos(folder: Path) -> dict[str, str]:
     """Offered QoS text per topic from a surviving metadata.yaml (sqlite3 keeps its own)."""
-    path = folder / 'metadata.yaml'
-    if not path.is_file():
-        return {}
     try:
-        info = (yaml.safe_load(path.read_text(encoding='utf-8')) or {}).get(
-            'rosbag2_bagfile_information') or {}
         result: dict[str, str] = {}
-        for item in info.get('topics_with_message_count') or []:
+        for item in _source_info(folder).get('topics_with_message_count') or []:
             meta = item['topic_metadata']
             qos = meta.get('offered_qos_profiles')
             result[meta['name']] = qos if isinstance(qos, str) else yaml.safe_dump(qos or [])
         return result
-    except (OSError, yaml.YAMLError, AttributeError, KeyError, TypeError):
+    except (yaml.YAMLError, AttributeError, KeyError, TypeError):
         return {}
 
 
@@ -354,15 +370,17 @@ def _copy_sqlite_topics(conn: sqlite3.Connection, writer: BagWriter,
 def _metadata_problems(folder: Path, counts: dict[str, int]) -> list[str]:
     """How a source's metadata.yaml disagrees with the messages recovered."""
     path = folder / METADATA_FILE
-    if not path.is_file():
+    if not path.exists():
         return ['no metadata.yaml']
+    document, problem = _read_source_yaml(path, 'bag metadata')
+    if problem is not None:
+        return [f'an unreadable metadata.yaml ({problem})']
     try:
-        info = (yaml.safe_load(path.read_text(encoding='utf-8')) or {}).get(
-            'rosbag2_bagfile_information') or {}
+        info = (document or {}).get('rosbag2_bagfile_information') or {}
         claimed = {str(item['topic_metadata']['name']): int(item['message_count'])
                    for item in info.get('topics_with_message_count') or []}
-    except (OSError, yaml.YAMLError, AttributeError, KeyError, TypeError, ValueError) as err:
-        return [f'an unreadable metadata.yaml ({err})']
+    except (AttributeError, KeyError, TypeError, ValueError) as err:
+        return [f'an unreadable metadata.yaml ({type(err).__name__}: {err})']
     return [f'metadata.yaml claimed {claimed.get(topic, 0)} messages of {topic}, the file '
             f'holds {count}' for topic, count in counts.items()
             if claimed.get(topic, 0) != count]
@@ -397,11 +415,15 @@ def repair_bag(src: str | Path, dst: str | Path | None = None) -> RepairReport:
     source = Path(src)
     storage_file, storage = find_storage_file(source)
     destination = Path(dst) if dst is not None else default_destination(source)
-    if destination.exists():
+    if destination.exists() or destination.is_symlink():
         msg = f'repair destination {destination} exists already; name a new folder'
         raise BagError(msg)
+    try:
+        check_output_folder(destination, 'repair destination')
+    except ConfigError as err:
+        raise BagError(str(err)) from err
     folder = storage_file.parent
-    metadata = _source_metadata(folder)
+    metadata, lost = _source_metadata(folder)
     stats = _Stats()
     try:
         with BagWriter(destination, storage=storage) as writer:
@@ -420,7 +442,7 @@ def repair_bag(src: str | Path, dst: str | Path | None = None) -> RepairReport:
         msg = (f'{storage_file} holds no complete MCAP chunk: the recorder was killed before '
                f'its first flush, nothing to recover')
         raise BagError(msg)
-    problems = _metadata_problems(folder, stats.counts) + problems
+    problems = _metadata_problems(folder, stats.counts) + lost + problems
     return RepairReport(
         source=source, destination=destination, storage=storage,
         message_counts=dict(stats.counts), source_was_complete=not problems,

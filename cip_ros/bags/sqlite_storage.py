@@ -5,12 +5,19 @@ The tables are rosbag2_storage_sqlite3's (``schema``, ``metadata``, ``topics``,
 and go in with one transaction per :meth:`Sqlite3Storage.flush`: a transaction either
 commits whole or is rolled back, so the database holds exactly the messages of the
 committed flushes (``durable_counts``), whatever fails.
+
+A transaction is committed by a thread of the storage's own, so that the recorder's
+thread, which in a composed graph is the loop's, does not wait the milliseconds SQLite
+takes to insert, index and sync a flush (the sqlite3 module releases the interpreter lock
+while SQLite works). One commit runs at a time; :meth:`Sqlite3Storage.flush` waits for
+the previous one and raises its error, if it failed.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 import sqlite3
+import threading
 
 from cip_ros.bags.metadata import METADATA_VERSION, ROS_DISTRO
 
@@ -88,6 +95,14 @@ class Sqlite3Storage:
         """Messages per topic id in the committed transactions."""
         self.durable_start_ns: int | None = None
         self.durable_end_ns: int | None = None
+        self._done = threading.Condition()
+        self._batch: list[tuple[int, int, bytes]] | None = None
+        """The rows the committer works on (None: it is idle)."""
+        self._failed: list[tuple[int, int, bytes]] = []
+        """The rows of a commit that failed: pending until discarded."""
+        self._error: sqlite3.Error | None = None
+        self._committer: threading.Thread | None = None
+        self._stopping = False
 
     def add_definition(self, msgtype: str, encoding: str, msgdef: str, type_hash: str) -> None:
         """Insert a ``message_definitions`` row (committed at once)."""
@@ -103,15 +118,19 @@ class Sqlite3Storage:
         self.durable_counts[topic_id] = 0
         return topic_id
 
+    def _uncommitted(self) -> list[tuple[int, int, bytes]]:
+        with self._done:
+            return [*self._failed, *(self._batch or ()), *self._rows]
+
     @property
     def pending_messages(self) -> int:
-        """Messages waiting for the next flush."""
-        return len(self._rows)
+        """Messages not committed yet (queued, being committed, or of a failed commit)."""
+        return len(self._uncommitted())
 
     def pending_counts(self) -> dict[int, int]:
-        """Messages per topic id waiting for the next flush."""
+        """Messages per topic id not committed yet (as :attr:`pending_messages`)."""
         counts: dict[int, int] = {}
-        for topic_id, _, _ in self._rows:
+        for topic_id, _, _ in self._uncommitted():
             counts[topic_id] = counts.get(topic_id, 0) + 1
         return counts
 
@@ -120,21 +139,66 @@ class Sqlite3Storage:
         self._rows.append((topic_id, log_time_ns, bytes(data)))
 
     def flush(self) -> bool:
-        """Commit the queued messages in one transaction.
+        """Hand the queued messages to the committer: one transaction, in its thread.
 
         Returns
         -------
         bool
-            Whether anything was committed.
+            Whether anything was handed over.
 
         Raises
         ------
         sqlite3.Error
-            If the transaction fails; it is rolled back and the messages stay queued.
+            If the previous transaction failed; it was rolled back and its messages are
+            pending (:meth:`discard_pending`).
         """
+        error = self.settle()
+        if error is not None:
+            raise error
         rows = self._rows
         if not rows:
             return False
+        self._rows = []
+        with self._done:
+            self._batch = rows
+            if self._committer is None:
+                self._committer = threading.Thread(target=self._commit_loop,
+                                                   name='sqlite3 committer', daemon=True)
+                self._committer.start()
+            self._done.notify_all()
+        return True
+
+    def settle(self) -> sqlite3.Error | None:
+        """Wait for the committer; the error of its transaction if it failed (once)."""
+        with self._done:
+            while self._batch is not None:
+                self._done.wait()
+            error, self._error = self._error, None
+        return error
+
+    def _commit_loop(self) -> None:
+        while True:
+            with self._done:
+                while self._batch is None and not self._stopping:
+                    self._done.wait()
+                if self._batch is None:
+                    return
+                rows = self._batch
+            error = None
+            try:
+                self._commit(rows)
+            except sqlite3.Error as err:
+                error = err
+            with self._done:
+                if error is None:
+                    self._committed(rows)
+                else:
+                    self._error = error
+                    self._failed.extend(rows)
+                self._batch = None
+                self._done.notify_all()
+
+    def _commit(self, rows: list[tuple[int, int, bytes]]) -> None:
         try:
             self._conn.execute('BEGIN')
             self._conn.executemany(_INSERT, rows)
@@ -142,25 +206,28 @@ class Sqlite3Storage:
         except sqlite3.Error:
             self._rollback()
             raise
-        for topic_id, count in self.pending_counts().items():
-            self.durable_counts[topic_id] = self.durable_counts.get(topic_id, 0) + count
+
+    def _committed(self, rows: list[tuple[int, int, bytes]]) -> None:
+        for topic_id, _, _ in rows:
+            self.durable_counts[topic_id] = self.durable_counts.get(topic_id, 0) + 1
         times = [row[1] for row in rows]
         low, high = min(times), max(times)
         self.durable_start_ns = low if self.durable_start_ns is None else min(
             self.durable_start_ns, low)
         self.durable_end_ns = high if self.durable_end_ns is None else max(
             self.durable_end_ns, high)
-        self._rows = []
-        return True
 
     def discard_pending(self) -> int:
-        """Forget the queued messages; returns how many."""
-        dropped = len(self._rows)
-        self._rows = []
+        """Forget the messages not committed (once the committer is idle); how many."""
+        self.settle()
+        with self._done:
+            dropped = len(self._rows) + len(self._failed)
+            self._rows, self._failed = [], []
         return dropped
 
     def stored_counts(self) -> dict[int, int]:
         """Messages per topic id as the database holds them (a full scan)."""
+        self.settle()
         return {int(t): int(n) for t, n in self._conn.execute(
             'SELECT topic_id, COUNT(*) FROM messages GROUP BY topic_id')}
 
@@ -173,12 +240,16 @@ class Sqlite3Storage:
             Whether the queued messages went in (False: they were dropped, the database
             holds the earlier transactions).
         """
-        complete = True
+        complete = self.settle() is None
+        rows, self._rows = self._rows, []
         try:
-            self.flush()
+            if complete and rows:
+                self._commit(rows)
+                self._committed(rows)
         except sqlite3.Error:
-            self.discard_pending()
             complete = False
+        if not complete:
+            self.discard_pending()
         if metadata_text is not None:
             try:
                 self._conn.execute('INSERT INTO metadata (metadata_version, metadata) '
@@ -189,7 +260,13 @@ class Sqlite3Storage:
         return complete
 
     def close(self) -> None:
-        """Close the connection (uncommitted work is rolled back)."""
+        """Stop the committer, close the connection (uncommitted work is rolled back)."""
+        self.settle()
+        with self._done:
+            self._stopping = True
+            self._done.notify_all()
+        if self._committer is not None:
+            self._committer.join()
         try:
             self._conn.close()
         except sqlite3.Error:

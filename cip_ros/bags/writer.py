@@ -180,7 +180,7 @@ class BagWriter:
         self.path = Path(path)
         _check_options(storage, compression, flush_period_s)
         if _exists(self.path):
-            msg = f'bag path {self.path} exists already; BagWriter only creates new bags'
+            msg = f'bag path {self.path} exists already; a bag is only written to a new path'
             raise BagError(msg)
         self.storage = storage
         self.compression = compression
@@ -226,7 +226,7 @@ class BagWriter:
             try:
                 self.path.mkdir(parents=True)
             except FileExistsError as err:
-                msg = f'bag path {self.path} exists already; BagWriter only creates new bags'
+                msg = f'bag path {self.path} exists already; a bag is only written to a new path'
                 raise BagError(msg) from err
             except (OSError, ValueError) as err:
                 msg = f'cannot create bag folder {self.path}: {_why(err)}'
@@ -472,6 +472,8 @@ class BagWriter:
             errno=err.errno if isinstance(err, OSError) else None,
             sqlite_error=getattr(err, 'sqlite_errorname', None) if isinstance(
                 err, sqlite3.Error) else None)
+        # metadata.yaml says where and why the recording ends (custom_data).
+        self._metadata['recording_stopped'] = f'{self.failure.reason} (during {during})'
         _LOG.error('bag %s stopped recording: %s', self.path, self.failure)
         if self._on_failure is not None:
             try:
@@ -553,6 +555,9 @@ class BagWriter:
         self._write_metadata(info)
 
     def _close_sqlite(self, storage: Sqlite3Storage) -> None:
+        error = storage.settle()  # the last flush's transaction
+        if error is not None and self.failure is None:
+            self._fail(error, 'close')
         counts = dict(storage.durable_counts)
         if self.failure is not None:
             try:

@@ -541,6 +541,10 @@ def check_value(spec: ParameterSpec, value: Any) -> Any:
     the limit it breaks.
     """
     name = spec.name
+    if value is None:  # YAML's null, or an empty list (rcl gives [] no type, so no value)
+        need = {'bool': 'true or false', 'string': 'a string',
+                'double_array': f'a list of {spec.length} numbers'}.get(spec.kind, 'a number')
+        raise ConfigError(f'{name} has no value (empty, null or []); it must be {need}')
     if spec.kind == 'bool':
         if not isinstance(value, bool):
             raise ConfigError(f'{name} = {value!r} must be true or false')
@@ -711,15 +715,51 @@ def ros_parameters(document: Mapping[str, Any], node_name: str | None = None) ->
     return flat
 
 
-def read_yaml(path: Path, what: str) -> Any:
-    """Parse a YAML file; ConfigError names the file and what it was meant to be."""
+MAX_YAML_BYTES = 16 << 20
+"""Largest YAML file :func:`read_yaml` reads: far above any parameters file or bag metadata,
+low enough that a wrong path (a device, a bag's storage file) is refused, not read whole."""
+
+
+def read_text(path: Path, what: str) -> str:
+    """A UTF-8 text file of at most MAX_YAML_BYTES; ConfigError names it and the problem.
+
+    Unreadable, a folder, too large, not UTF-8 (the first bad byte and its offset).
+    """
+    if path.is_dir():
+        raise ConfigError(f'{what} {path} is a folder, not a file')
     try:
-        return yaml.safe_load(path.read_text())
+        with path.open('rb') as stream:
+            data = stream.read(MAX_YAML_BYTES + 1)
     except OSError as err:
-        raise ConfigError(f'cannot read {what} {path}: {err}') from err
+        raise ConfigError(f'cannot read {what} {path}: {err.strerror or err}') from err
+    if len(data) > MAX_YAML_BYTES:
+        raise ConfigError(f'{what} {path} is larger than {MAX_YAML_BYTES >> 20} MB')
+    try:
+        return data.decode('utf-8')
+    except UnicodeDecodeError as err:
+        raise ConfigError(f'{what} {path} is not UTF-8 text (byte 0x{data[err.start]:02x} '
+                          f'at offset {err.start})') from err
+
+
+def read_yaml(path: Path, what: str, loader: Any = yaml.SafeLoader) -> Any:
+    """Parse a UTF-8 YAML file; ConfigError names the file, what it was meant to be, and why.
+
+    ``loader``: a safe loader class (yaml.CSafeLoader where speed matters).
+
+    Every way a file can fail is one such error: those of :func:`read_text`, not YAML,
+    nested too deeply, or holding a value YAML resolves but cannot build (``2020-13-45``
+    as a date).
+    """
+    text = read_text(path, what)
+    try:
+        return yaml.load(text, Loader=loader)
     except yaml.YAMLError as err:  # one line: the parser's message spans several
         raise ConfigError(f'{what} {path} is not valid YAML: {" ".join(str(err).split())}') \
             from err
+    except RecursionError as err:
+        raise ConfigError(f'{what} {path} is not valid YAML: it nests too deeply') from err
+    except (ValueError, OverflowError) as err:
+        raise ConfigError(f'{what} {path} is not valid YAML: {err}') from err
 
 
 def load_config(path: str | Path, base: Config | None = None) -> Config:
@@ -731,11 +771,11 @@ def load_config(path: str | Path, base: Config | None = None) -> Config:
     if not isinstance(document, Mapping):
         raise ConfigError(f'configuration file {path} must hold a mapping, not '
                           f'{type(document).__name__}')
-    if any(isinstance(v, Mapping) and 'ros__parameters' in v for v in document.values()):
-        flat = ros_parameters(document)
-    else:
-        flat = _flatten(document)
     try:
+        if any(isinstance(v, Mapping) and 'ros__parameters' in v for v in document.values()):
+            flat = ros_parameters(document)
+        else:
+            flat = _flatten(document)
         return from_flat(flat, base)
     except ConfigError as err:
         raise ConfigError(f'{path}: {err}') from err

@@ -260,19 +260,20 @@ class ArmingSupervisor:
 
     def check(self, state: PlantState) -> bool:
         """Trip on a fall or a rail overrun; True while the controller stays armed."""
-        fall = self.limits.fall_angle_rad
-        theta = state[2]
-        if not -fall <= theta <= fall:  # NaN trips too
-            self.trip(f'pendulum fell: |theta| = {abs(theta):.3f} rad > '
-                      f'safety.fall_angle_rad = {fall:g} rad')
-            return False
-        stop = self._rail.stopping_point_m(state[0], state[1])
-        limit = self.limits.soft_limit_m
-        if not -limit <= stop <= limit:
-            self.trip(f'cart would stop at x = {stop:.3f} m (x = {state[0]:.3f} m, '
-                      f'v = {state[1]:.3f} m/s), beyond safety.soft_limit_m = +-{limit:g} m')
+        reason = _trip_reason(state, self.limits, self._rail)
+        if reason is not None:
+            self.trip(reason)
             return False
         return True
+
+    def refusal(self, limits: ArmingLimits, state: PlantState | None) -> str | None:
+        """Why new ``limits`` must be refused now: armed, and ``state`` would trip them."""
+        if not self.armed or state is None:
+            return None
+        rail = RailGuard(limits.soft_limit_m, limits.deceleration_m_s2, 1.0)
+        reason = _trip_reason(state, limits, rail)
+        return None if reason is None else (f'refused while armed: the present state would '
+                                            f'trip at once ({reason}); disarm first')
 
     def check_fresh(self, age_s: float) -> bool:
         """Trip when armed and the newest state is older than the timeout."""
@@ -333,21 +334,65 @@ class ArmingSupervisor:
         self.trips += 1
 
 
+def _trip_reason(state: PlantState, limits: ArmingLimits, rail: RailGuard) -> str | None:
+    """Why an armed controller must trip on ``state`` (a fall, a rail overrun), or None."""
+    fall = limits.fall_angle_rad
+    theta = state[2]
+    if not -fall <= theta <= fall:  # NaN trips too
+        return f'pendulum fell: |theta| = {abs(theta):.3f} rad > safety.fall_angle_rad = ' \
+               f'{fall:g} rad'
+    stop = rail.stopping_point_m(state[0], state[1])
+    limit = limits.soft_limit_m
+    if not -limit <= stop <= limit:
+        return (f'cart would stop at x = {stop:.3f} m (x = {state[0]:.3f} m, v = '
+                f'{state[1]:.3f} m/s), beyond safety.soft_limit_m = +-{limit:g} m')
+    return None
+
+
+class SinglePublisher:
+    """A loop input that must have one publisher: counts, contests, unused samples.
+
+    A message carries nothing that tells its publisher (rclpy's EventsExecutor hands no
+    message info), so a second publisher's samples cannot be told from the owner's: while
+    the topic has more than one, none of its samples is used (:attr:`contested`), and
+    the node enters its safe state once.
+    """
+
+    def __init__(self, topic: str) -> None:
+        self.topic = topic
+        self.publishers = 0
+        self.contested: str | None = None
+        """Why the topic's samples are not used (None while one publisher is left)."""
+        self.unused = 0
+        """Samples received while contested."""
+
+    def count(self, publishers: int) -> str | None:
+        """The publishers counted now; ``'contested'`` or ``'cleared'`` on a change."""
+        self.publishers = publishers
+        if publishers > 1 and self.contested is None:
+            self.contested = (f'{publishers} publishers on {self.topic}, where only its owner '
+                              f'may publish: their samples cannot be told apart and none is '
+                              f'used')
+            return 'contested'
+        if publishers <= 1 and self.contested is not None:
+            self.contested = None
+            return 'cleared'
+        return None
+
+
 class CommandGate:
     """Which commands may move the cart: the stepper driver's rules against foreign ones.
 
     A command is followed only when it answers an encoder sample seen within the last
-    ``memory`` samples, while the controller says it is armed, and while the command
-    topic has a single publisher. A second publisher is a second commander: from then on
-    every command is refused (``refusing`` says why) until one publisher is left and the
-    controller arms again.
+    ``memory`` samples and while the controller says it is armed. After a fault (a
+    second commander among them: the command topic is a :class:`SinglePublisher` input)
+    every command is refused (``refusing`` says why) until the controller arms again.
     """
 
     def __init__(self, memory: int) -> None:
         self._samples: deque[int] = deque(maxlen=max(1, memory))
         self._sample_set: set[int] = set()
         self.controller_armed = False
-        self.commanders = 0
         self.refusing: str | None = None
         self.refused = 0
 
@@ -360,22 +405,12 @@ class CommandGate:
         self._sample_set.add(stamp_ns)
 
     def armed(self, armed: bool) -> bool:
-        """The controller's arm state; True when it ends a refusal (one commander left)."""
-        resumed = armed and not self.controller_armed and self.refusing is not None \
-            and self.commanders <= 1
+        """The controller's arm state; True when it ends a refusal (it armed again)."""
+        resumed = armed and not self.controller_armed and self.refusing is not None
         if resumed:
             self.refusing = None
         self.controller_armed = armed
         return resumed
-
-    def publishers(self, count: int, topic: str) -> bool:
-        """The publishers on the command topic; True when this starts a refusal."""
-        self.commanders = count
-        if count > 1 and self.refusing is None:
-            self.refusing = (f'{count} publishers on {topic}: a second commander; one must be '
-                             f'left and the controller re-armed')
-            return True
-        return False
 
     def refuse(self, reason: str) -> None:
         """Refuse every command from now on (a fault), until the controller re-arms."""

@@ -76,7 +76,22 @@ def load_scenarios(path: str | Path | None = None) -> dict[str, Scenario]:
     document = read_yaml(path, 'scenarios file')
     if not isinstance(document, Mapping) or not document:
         raise ConfigError(f'scenarios file {path} must map scenario names to entries')
-    return {str(k): scenario_from_mapping(str(k), v) for k, v in document.items()}
+    scenarios = {}
+    for key, item in document.items():
+        name = str(key)
+        if not isinstance(item, Mapping):
+            raise ConfigError(f'scenarios file {path}: {name} must be a mapping with '
+                              f'duration_s, initial_state and disturbance, not '
+                              f'{type(item).__name__}')
+        disturbance = item.get('disturbance')
+        if disturbance is not None and not isinstance(disturbance, list):
+            raise ConfigError(f'scenarios file {path}: {name}.disturbance must be a list of '
+                              f'segments, not {type(disturbance).__name__}')
+        try:
+            scenarios[name] = scenario_from_mapping(name, item)
+        except ConfigError as err:
+            raise ConfigError(f'scenarios file {path}: {err}') from err
+    return scenarios
 
 
 def get_scenario(name: str, path: str | Path | None = None) -> Scenario:

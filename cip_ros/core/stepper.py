@@ -176,6 +176,6 @@ def driver_status(gate: CommandGate, drive: CartDrive, watchdog: CommandWatchdog
         ('command_age_ms', age), ('command_gap_max_ms', gap_ms),
         ('position_m', drive.position_m), ('velocity_m_s', drive.driver.velocity_m_s),
         ('position_referenced', drive.referenced), ('rereferences', drive.rereferences),
-        ('controller_armed', gate.controller_armed), ('commanders', gate.commanders),
+        ('controller_armed', gate.controller_armed),
         ('refused_commands', gate.refused), ('rail_brake_samples', drive.braked_samples),
         ('limited_samples', drive.limited_samples), ('dropped_samples', 0)]

@@ -1,12 +1,9 @@
 r"""Frames of the device protocol: COBS framing, CRC-16, encode and decode of every type.
 
 A frame on the wire is ``COBS(payload + crc16_le(payload)) + b'\\x00'``. The CRC is
-CRC-16/IBM-3740 (CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor;
-``crc.Crc16.IBM_3740`` of the ``crc`` package). The hot path computes it with the
-standard library's ``binascii.crc_hqx`` (the same CRC, in C; the ``crc`` package's
-table-driven calculator takes about 30 us per frame, more than the whole budget of an
-encode and a decode), and :func:`crc16_reference` gives the ``crc`` package's value for
-the tests to compare against.
+CRC-16/IBM-3740 (CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor),
+computed with the standard library's ``binascii.crc_hqx`` (the same CRC, in C); the tests
+compare it with crcmod's ``crc-ccitt-false`` and with the spec's bitwise definition.
 
 Decoding checks, in this order, and raises the first failure: COBS
 (:class:`FramingError`), size bounds (:class:`FramingError`), CRC (:class:`CrcError`),
@@ -23,7 +20,6 @@ import struct
 from typing import NamedTuple
 
 from cobs import cobs  # type: ignore[import-untyped]
-import crc
 
 from cip_ros.device.errors import (
     CrcError,
@@ -50,9 +46,6 @@ from cip_ros.device.protocol import (
     PROTOCOL_VERSION,
 )
 
-CRC_CONFIGURATION: crc.Configuration = crc.Crc16.IBM_3740.value
-"""The pinned configuration of the ``crc`` package (poly 0x1021, init 0xFFFF)."""
-
 _DELIMITER = bytes([DELIMITER])
 _FIELD_RANGES = {
     'B': (0, 0xFF), 'H': (0, 0xFFFF), 'I': (0, 0xFFFF_FFFF),
@@ -63,14 +56,6 @@ _FIELD_RANGES = {
 def crc16(data: bytes | bytearray | memoryview) -> int:
     """CRC-16/IBM-3740 of ``data`` (fast path, ``binascii.crc_hqx``)."""
     return crc_hqx(data, CRC_INIT)
-
-
-_REFERENCE = crc.Calculator(CRC_CONFIGURATION, optimized=True)
-
-
-def crc16_reference(data: bytes) -> int:
-    """The same CRC from the ``crc`` package's calculator (slow; for checks)."""
-    return int(_REFERENCE.checksum(data))
 
 
 class _Layout(NamedTuple):

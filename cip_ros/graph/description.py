@@ -122,47 +122,13 @@ def _yaml(value: Any) -> str:
     return str(value)
 
 
-@dataclass(frozen=True)
-class Interfaces:
-    """What one node publishes, subscribes to and serves (names relative to its namespace).
-
-    The SROS2 policy is generated from these (cip_ros.graph.security), and a test compares
-    them with what the running nodes create. rclpy's own (/rosout, /parameter_events, the
-    parameter services) come on top, for every node.
-    """
-
-    publish: tuple[str, ...] = ()
-    subscribe: tuple[str, ...] = ()
-    serve: tuple[str, ...] = ()
-
-
-INTERFACES: dict[str, Interfaces] = {
-    'plant_sim': Interfaces(
-        publish=('encoder/counts', 'ground_truth/state', '/clock', '/diagnostics'),
-        subscribe=('stepper/command', 'push', 'recorder/progress')),
-    'rig_bridge': Interfaces(
-        publish=('encoder/counts', '/diagnostics', '~/transition_event'),
-        subscribe=('stepper/command',),
-        serve=('~/change_state', '~/get_state', '~/get_available_states',
-               '~/get_available_transitions', '~/get_transition_graph')),
-    'encoder_driver': Interfaces(
-        publish=('joint_states', '/diagnostics'), subscribe=('encoder/counts', '/clock'),
-        serve=('~/zero_cart', '~/zero_pendulum_hanging')),
-    'state_estimator': Interfaces(
-        publish=('state_estimate', '/diagnostics'),
-        subscribe=('joint_states', 'stepper/applied_acceleration', '/clock')),
-    'controller': Interfaces(
-        publish=('command', 'controller/armed', '/diagnostics'),
-        subscribe=('state_estimate', '/diagnostics', '/clock'),
-        serve=('~/arm', '~/disarm')),
-    'stepper_driver': Interfaces(
-        publish=('stepper/applied_acceleration', 'disturbance', 'stepper/command',
-                 '/diagnostics'),
-        subscribe=('command', 'joint_states', 'controller/armed', '/clock')),
-    'recorder': Interfaces(
-        publish=('/diagnostics', 'recorder/progress'),
-        subscribe=('encoder/counts', 'joint_states', 'state_estimate', 'command',
-                   'stepper/command', 'stepper/applied_acceleration', 'disturbance',
-                   'ground_truth/state', '/clock', '/diagnostics')),
+RUN_DESCRIPTION: dict[str, tuple[str, ...]] = {
+    'controller': ('controller_type', 'alpha', 'k_sw', 'q_diag', 'r'),
+    'plant_sim': ('mode', 'scenario', 'sample_rate_hz', 'sim.duration_s'),
+    'rig_bridge': ('mode', 'sample_rate_hz', 'rig.port'),
+    'state_estimator': ('estimator.estimator_type',),
+    'stepper_driver': ('scenario',),
 }
-"""Every node's interfaces; ``/clock`` is subscribed in lock-step (use_sim_time) only."""
+"""What a bag says about its run, read from the running nodes' parameters by the recorder,
+whoever started it (docs/bags.md): node -> parameters. The first node that has one gives
+it."""

@@ -20,6 +20,7 @@ refuses ``use_sim_time:=true``: on a rig nothing may switch them off.
 from __future__ import annotations
 
 from collections.abc import Callable
+import importlib
 import inspect
 import os
 import time
@@ -30,7 +31,7 @@ from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile
+from rclpy.publisher import Publisher
 from rclpy.service import Service
 from rclpy.subscription import Subscription
 from rclpy.timer import Timer
@@ -38,15 +39,21 @@ from rclpy.timer import Timer
 from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.health import Health
-from cip_ros.core.safety import check_not_future, check_sample_age
+from cip_ros.core.safety import check_not_future, check_sample_age, SinglePublisher
+from cip_ros.graph.interfaces import INTERFACES
 from cip_ros.nodes.clocks import resettable_timer_clock
 from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
 from cip_ros.nodes.housekeeping import held_job, HOUSEKEEPING
-from cip_ros.nodes.logs import route_core_logging, ThrottledLog
+from cip_ros.nodes.logs import callback_done, callback_of, route_core_logging, ThrottledLog
 from cip_ros.nodes.parameters import NodeParameters
+from cip_ros.nodes.qos import PROFILES
 from cip_ros.sim.pacing import CLOCK_PERIOD_NS
+from cip_ros.topics import DIAGNOSTICS, Topic
+from cip_ros.topics import Service as GraphService
 
 Prepared = TypeVar('Prepared')
+PUBLISHER_CHECK_PERIOD_S = 0.1
+"""How often a node counts the publishers of its single-publisher inputs (s)."""
 PROFILE = os.environ.get('CIP_ROS_PROFILE', '') not in ('', '0')
 """With CIP_ROS_PROFILE=1 every guarded callback's CPU time is counted (benchmarks/
 profile_loop.py prints the table); off, the guards cost nothing more."""
@@ -83,6 +90,12 @@ def _profiled(node: str, name: str, callback: Callable[..., Any],
     return timed_timer if timer else timed
 
 
+def interface_class(type_name: str) -> Any:
+    """The rclpy class of a message or service type (``sensor_msgs/msg/JointState``)."""
+    package, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{package}.{kind}'), name)
+
+
 class CipNode(Node):
     """Base of every cip_ros node.
 
@@ -117,18 +130,20 @@ class CipNode(Node):
         self._max_future_ns = 0
         self._lockstep_future_ns = 0
         self._sim_now_ns = -1 << 62  # lock-step: the newest reading of the /clock
+        self._single: list[tuple[SinglePublisher, Subscription[Any]]] = []
+        self.interfaces = INTERFACES[self.NAME]
         if self.CHAIN_PLACE:
             HOUSEKEEPING.register(self, self.CHAIN_PLACE)
 
     # Parameters ---------------------------------------------------------------------
     def declare_config(self, prepare: Callable[[Config], Prepared],
                        apply: Callable[[Config, Prepared], None] | None = None, *,
-                       computed: tuple[tuple[str, Any], ...] = (),
-                       fixed: bool = False) -> NodeParameters[Prepared]:
+                       computed: tuple[tuple[str, Any], ...] = ()
+                       ) -> NodeParameters[Prepared]:
         """Declare this node's parameters; fix its time base from ``mode``."""
         guarded_apply = None if apply is None else self._guard_apply(apply)
         params = NodeParameters(self, self.NAME, prepare, guarded_apply, computed=computed,
-                                fixed=fixed)
+                                fixed=not self.interfaces.runtime_changes)
         self.realtime = params.config.mode == 'realtime'
         sim_time = self.get_parameter('use_sim_time').value is True
         if self.realtime and sim_time:
@@ -143,23 +158,74 @@ class CipNode(Node):
     def _guard_apply(self, apply: Callable[[Config, Prepared], None]
                      ) -> Callable[[Config, Prepared], None]:
         def guarded(config: Config, prepared: Prepared) -> None:
+            previous = callback_of(self)
             try:
                 apply(config, prepared)
             except Exception as err:  # the node's safe state instead of a dead process
                 self._callback_failed('parameter change', err)
+            finally:
+                callback_done(previous)
         return guarded
 
-    # Guarded callbacks ----------------------------------------------------------------
-    def subscribe(self, msg_type: Any, topic: str, callback: Callable[[Any], None],
-                  qos: QoSProfile | int, *, raw: bool = False) -> Subscription[Any]:
-        """A subscription whose callback is guarded."""
+    # Endpoints, as the node's declaration has them ----------------------------------------
+    def publisher(self, topic: Topic) -> Publisher[Any]:
+        """The publisher of ``topic`` the node declares (cip_ros.graph.interfaces)."""
+        declared = self.interfaces.publication(topic)
+        if declared is None:
+            raise LookupError(f'{self.NAME} does not declare a publisher on {topic.name} '
+                              f'(cip_ros/graph/interfaces.py)')
+        create = self.create_publisher
+        if declared.when == 'active':  # only a LifecycleNode declares one
+            create = self.create_lifecycle_publisher  # type: ignore[attr-defined]
+        publisher: Publisher[Any] = create(interface_class(topic.msgtype), topic.name,
+                                           PROFILES[declared.qos])
+        return publisher
+
+    def subscribe(self, topic: Topic, callback: Callable[[Any], None], *,
+                  raw: bool = False) -> Subscription[Any]:
+        """The subscription to ``topic`` the node declares, its callback guarded.
+
+        A loop input only its owner may publish (``owner_only``): while it has more
+        publishers its samples are not used and the node is in its safe state
+        (:meth:`_count_publishers`).
+        """
+        declared = self.interfaces.subscription(topic)
+        if declared is None:
+            raise LookupError(f'{self.NAME} does not declare a subscription to {topic.name} '
+                              f'(cip_ros/graph/interfaces.py)')
+        name = topic.name
+        watch = SinglePublisher(self.resolve_topic_name(name)) if declared.owner_only else None
+
         def guarded(msg: Any) -> None:
+            if watch is not None and watch.contested is not None:
+                watch.unused += 1
+                return
+            previous = callback_of(self)
             try:
                 callback(msg)
             except Exception as err:  # the node's safe state instead of a dead process
-                self._callback_failed(f'{topic} callback', err)
-        run = _profiled(self.NAME, topic, guarded) if PROFILE else guarded
-        return self.create_subscription(msg_type, topic, run, qos, raw=raw)
+                self._callback_failed(f'{name} callback', err)
+            finally:
+                callback_done(previous)
+        run = _profiled(self.NAME, name, guarded) if PROFILE else guarded
+        subscription = self.create_subscription(interface_class(topic.msgtype), name, run,
+                                                PROFILES[declared.qos], raw=raw)
+        if watch is not None:
+            if not self._single:
+                self.every(PUBLISHER_CHECK_PERIOD_S, self._count_publishers, held=True)
+            self._single.append((watch, subscription))
+        return subscription
+
+    def _count_publishers(self) -> None:
+        for watch, subscription in self._single:
+            change = watch.count(subscription.get_publisher_count())
+            if change == 'contested':
+                self.input_contested(watch.contested or '')
+                self.publish_status()
+            elif change == 'cleared':
+                self.get_logger().info(f'one publisher again on {watch.topic}: its samples are '
+                                       f'used again ({watch.unused} were not)')
+                self.publish_status()
 
     def every(self, period_s: float, callback: Callable[[], None], *,
               resettable: bool = False, held: bool = False) -> Timer:
@@ -172,10 +238,13 @@ class CipNode(Node):
         name = getattr(callback, '__name__', 'timer')
 
         def guarded() -> None:
+            previous = callback_of(self)
             try:
                 callback()
             except Exception as err:  # the node's safe state instead of a dead process
                 self._callback_failed(f'{name} timer', err)
+            finally:
+                callback_done(previous)
         clock = resettable_timer_clock() if resettable else self.timer_clock
         run: Any = _profiled(self.NAME, f'{name} timer', guarded, timer=True) if PROFILE \
             else guarded
@@ -186,16 +255,27 @@ class CipNode(Node):
         run.__signature__ = NO_ARGUMENTS
         return self.create_timer(period_s, run, clock=clock)
 
-    def serve(self, srv_type: Any, name: str,
+    def serve(self, service: GraphService,
               callback: Callable[[Any, Any], Any]) -> Service[Any, Any]:
-        """A service whose callback is guarded (a failure answers with the empty response)."""
+        """The service the node declares, its callback guarded.
+
+        A failure answers with the empty response.
+        """
+        if service not in self.interfaces.serves:
+            raise LookupError(f'{self.NAME} does not declare the service {service.name} '
+                              f'(cip_ros/graph/interfaces.py)')
+        name = service.local_name
+
         def guarded(request: Any, response: Any) -> Any:
+            previous = callback_of(self)
             try:
                 return callback(request, response)
             except Exception as err:  # the node's safe state instead of a dead process
                 self._callback_failed(f'{name} service', err)
                 return response
-        return self.create_service(srv_type, name, guarded)
+            finally:
+                callback_done(previous)
+        return self.create_service(interface_class(service.srvtype), name, guarded)
 
     def _callback_failed(self, where: str, err: Exception) -> None:
         self.faults += 1
@@ -216,6 +296,11 @@ class CipNode(Node):
 
     def enter_safe_state(self, reason: str) -> None:
         """Stop doing what could move the cart; every node overrides this."""
+
+    def input_contested(self, reason: str) -> None:
+        """A single-publisher input has more publishers: by default, the safe state."""
+        self.get_logger().error(f'{reason}; entering the safe state')
+        self.enter_safe_state(reason)
 
     # Input stamps ---------------------------------------------------------------------
     def set_input_limits(self, config: Config) -> None:
@@ -251,9 +336,18 @@ class CipNode(Node):
     def start_diagnostics(self, period_s: float) -> NodeDiagnostics:
         """The node's /diagnostics status, every ``period_s`` and on demand."""
         self.diagnostics = NodeDiagnostics(self, self.TASK, self.HARDWARE_ID, self.monitor,
-                                           self._status)
+                                           self._status, self.publisher(DIAGNOSTICS),
+                                           self.run_time_ns)
         self.every(period_s, self.diagnostics.publish, held=True)
         return self.diagnostics
+
+    def run_time_ns(self) -> int:
+        """The run's clock now: simulated time in lock-step, the wall clock in real time.
+
+        A loop node's ROS clock is that (use_sim_time in lock-step); the plant, which makes
+        simulated time, and the recorder, which follows it, say so themselves.
+        """
+        return int(self.get_clock().now().nanoseconds)
 
     def sample_done(self, stamp_ns: int) -> None:
         """Count the output for the sample stamped ``stamp_ns``; at the chain's end, more.
@@ -273,8 +367,14 @@ class CipNode(Node):
         level, message, own = self.health()
         values = [('node', self.full_name), *own,
                   ('rejected_messages', self.log.rejected), ('faults', self.faults)]
+        if self._single:
+            values.append(('samples_unused_while_contested',
+                           sum(w.unused for w, _ in self._single)))
         if self.fault is not None:
             return Health.ERROR, f'fault: {self.fault}', values
+        contested = [w.contested for w, _ in self._single if w.contested is not None]
+        if contested:
+            return Health.ERROR, contested[0], values
         return level, message, values
 
     def health(self) -> NodeStatus:

@@ -19,9 +19,6 @@ import time
 from typing import Any, NamedTuple
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import AccelStamped
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
@@ -33,7 +30,7 @@ from cip_ros.core.controllers import (
     transferred,
 )
 from cip_ros.core.design import design_sliding_surface
-from cip_ros.core.errors import DesignError, MessageError
+from cip_ros.core.errors import ConfigError, DesignError, MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.records import PlantState
 from cip_ros.core.safety import (
@@ -45,12 +42,12 @@ from cip_ros.core.safety import (
 )
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.qos import LATCHED_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
+from cip_ros.nodes.parameters import COMPUTED_PARAMETERS
 from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import ARMED, COMMAND, DIAGNOSTICS, STATE_ESTIMATE
+from cip_ros.topics import ARM, ARMED, COMMAND, DIAGNOSTICS, DISARM, STATE_ESTIMATE, SURFACE
 
 Law = IntegralLqr | IntegralSlidingMode
-GAINS = (('gains.k', [0.0] * 5), ('gains.c', [0.0] * 5))
+GAINS = tuple((name, [0.0] * 5) for name in COMPUTED_PARAMETERS)
 STALE_CHECK_PERIOD_S = 0.02
 """How often the real-time state watchdog looks (s)."""
 RECORDER_STATUS = 'recorder: bag'
@@ -89,14 +86,15 @@ class ControllerNode(CipNode):
         self._state_in = conv.StateIn()
         self._command_out = conv.AccelOut()
         self.set_input_limits(config)
-        self.pub = self.create_publisher(AccelStamped, COMMAND.name, LOOP_PUBLISHER_QOS)
-        self.armed_pub = self.create_publisher(Bool, ARMED.name, LATCHED_QOS)
-        self.subscribe(JointState, STATE_ESTIMATE.name, self._on_state, LOOP_SUBSCRIBER_QOS,
-                       raw=True)
-        self.serve(Trigger, '~/arm', self._on_arm)
-        self.serve(Trigger, '~/disarm', self._on_disarm)
+        self.pub = self.publisher(COMMAND)
+        self.surface_pub = self.publisher(SURFACE)
+        self._surface_out = conv.SurfaceOut()
+        self.armed_pub = self.publisher(ARMED)
+        self.subscribe(STATE_ESTIMATE, self._on_state, raw=True)
+        self.serve(ARM, self._on_arm)
+        self.serve(DISARM, self._on_disarm)
         if config.safety.stop_on_record_loss:
-            self.subscribe(DiagnosticArray, DIAGNOSTICS.name, self._on_diagnostics, 10)
+            self.subscribe(DIAGNOSTICS, self._on_diagnostics)
         self.start_diagnostics(config.diagnostics_period_s)
         self._last_look_ns = time.monotonic_ns()
         if self.realtime:
@@ -109,6 +107,10 @@ class ControllerNode(CipNode):
         """Design, bumpless transfer and limits of a configuration; raises to reject it."""
         key = (config.controller, config.model, config.dt_s)
         limits = ArmingLimits.from_config(config.safety, config.stepper.max_acceleration_m_s2)
+        if self.law is not None:
+            refusal = self.supervisor.refusal(limits, self._last_state)
+            if refusal is not None:
+                raise ConfigError(refusal)
         if self.law is not None and key == self.params.prepared.design_key:
             return self.params.prepared._replace(limits=limits)
         try:
@@ -169,7 +171,8 @@ class ControllerNode(CipNode):
             self._tripped()
             return
         assert self.law is not None
-        u = self.law.step(state).acceleration_m_s2
+        out = self.law.step(state)
+        u = out.acceleration_m_s2
         if not math.isfinite(u):
             supervisor.trip(f'controller output {u!r} m/s^2 is not finite')
             self._tripped()
@@ -178,6 +181,8 @@ class ControllerNode(CipNode):
         self._last_command_stamp_ns = stamp_ns
         self._last_msg = self._command_out.write(u, stamp_ns)
         self.pub.publish(self._last_msg)
+        if self.surface_pub.get_subscription_count():
+            self.surface_pub.publish(self._surface_out.write(out, stamp_ns))
         self.sample_done(stamp_ns)
 
     # Arming --------------------------------------------------------------------------

@@ -27,13 +27,12 @@ import math
 import time
 from typing import Any
 
-from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.stats import percentile
-from cip_ros.topics import DIAGNOSTICS
 from cip_ros.wire import diagnostic_array_cdr
 
 LATENCY_BUFFER = 2048
@@ -129,18 +128,24 @@ class NodeDiagnostics:
         The node's output counter.
     collect : callable
         Returns the node's (level, message, own key-value pairs).
+    publisher : Publisher
+        The node's publisher of /diagnostics.
+    now_ns : callable
+        The time a report is stamped with: the run's clock (simulated time in lock-step,
+        for every node alike, the wall clock in real time).
 
     The node calls :meth:`publish` from its status timer and on safety events.
     """
 
     def __init__(self, node: Node, task: str, hardware_id: str, monitor: LoopMonitor,
-                 collect: Callable[[], NodeStatus]) -> None:
-        self._node = node
+                 collect: Callable[[], NodeStatus], publisher: Publisher[Any],
+                 now_ns: Callable[[], int]) -> None:
         self.name = f'{node.get_name()}: {task}'
         self.hardware_id = hardware_id
         self._monitor = monitor
         self._collect = collect
-        self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS.name, 10)
+        self._pub = publisher
+        self._now_ns = now_ns
         self.last: HealthReport | None = None
 
     def report(self) -> HealthReport:
@@ -153,5 +158,4 @@ class NodeDiagnostics:
     def publish(self) -> None:
         """Publish the status now."""
         self.last = self.report()
-        stamp_ns = self._node.get_clock().now().nanoseconds
-        self._pub.publish(diagnostic_array_cdr(stamp_ns, [self.last]))
+        self._pub.publish(diagnostic_array_cdr(self._now_ns(), [self.last]))

@@ -25,7 +25,6 @@ from collections.abc import Callable
 from typing import Any
 
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from cip_ros import conversions as conv
@@ -40,9 +39,8 @@ from cip_ros.device.errors import CalibrationError
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import input_health, NodeStatus
 from cip_ros.nodes.encoder_sources import open_source
-from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS
 from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import JOINT_POSITIONS
+from cip_ros.topics import JOINT_POSITIONS, ZERO_CART, ZERO_PENDULUM_HANGING
 
 
 class EncoderDriver(CipNode):
@@ -59,9 +57,9 @@ class EncoderDriver(CipNode):
         self._positions_out = conv.PositionsOut()
         self.window = CountsWindow()
         self._apply(self.params.config, self.params.prepared)
-        self.pub = self.create_publisher(JointState, JOINT_POSITIONS.name, LOOP_PUBLISHER_QOS)
-        self.serve(Trigger, '~/zero_cart', self._zero_cart)
-        self.serve(Trigger, '~/zero_pendulum_hanging', self._zero_pendulum_hanging)
+        self.pub = self.publisher(JOINT_POSITIONS)
+        self.serve(ZERO_CART, self._zero_cart)
+        self.serve(ZERO_PENDULUM_HANGING, self._zero_pendulum_hanging)
         self.start_diagnostics(self.params.config.diagnostics_period_s)
         self.source = open_source(self.params.config.encoder.source, self, self._on_counts,
                                   self._on_reject)

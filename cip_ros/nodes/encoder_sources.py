@@ -50,8 +50,7 @@ class TopicEncoderSource:
         self._counts_in = conv.CountsIn()
         subscribe = getattr(node, 'subscribe', None)  # a CipNode guards the callback
         if subscribe is not None:
-            self._sub = subscribe(JointState, ENCODER_COUNTS.name, self._on_data,
-                                  LOOP_SUBSCRIBER_QOS, raw=True)
+            self._sub = subscribe(ENCODER_COUNTS, self._on_data, raw=True)
         else:
             self._sub = node.create_subscription(JointState, ENCODER_COUNTS.name, self._on_data,
                                                  LOOP_SUBSCRIBER_QOS, raw=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 import logging
+import threading
 import time
 
 from rclpy.impl.rcutils_logger import RcutilsLogger
@@ -65,13 +66,32 @@ class ThrottledLog:
             self._logger.error(self._text(text, held))
 
 
+_RUNNING = threading.local()
+"""The node whose callback runs in this thread (``node``), if any."""
+
+
+def callback_of(node: Node) -> Node | None:
+    """Note that a callback of ``node`` runs in this thread; the node noted before."""
+    previous: Node | None = getattr(_RUNNING, 'node', None)
+    _RUNNING.node = node
+    return previous
+
+
+def callback_done(previous: Node | None) -> None:
+    """The callback noted by :func:`callback_of` returned: note ``previous`` again."""
+    _RUNNING.node = previous
+
+
 class _RclpyHandler(logging.Handler):
+    """Logs a core record under the node whose callback made it (else the first node)."""
+
     def __init__(self, node: Node) -> None:
         super().__init__()
-        self._logger = node.get_logger()
+        self._fallback = node
 
     def emit(self, record: logging.LogRecord) -> None:
-        log_at(self._logger, record.levelno, self.format(record))
+        node = getattr(_RUNNING, 'node', None) or self._fallback
+        log_at(node.get_logger(), record.levelno, self.format(record))
 
 
 def log_at(logger: RcutilsLogger, level: int, message: str) -> None:
@@ -87,7 +107,12 @@ def log_at(logger: RcutilsLogger, level: int, message: str) -> None:
 
 
 def route_core_logging(node: Node) -> None:
-    """Send the ROS-free packages' ``logging`` records to this node's rclpy logger."""
+    """Send the ROS-free packages' ``logging`` records to the nodes' rclpy loggers.
+
+    A record goes to the node whose guarded callback made it (cip_ros.nodes.base), so a
+    bag's failure is logged under the recorder even in a composed graph; records made
+    outside any callback (start-up, another thread) go to the process's first node.
+    """
     for name in ('cip_ros.core', 'cip_ros.sim', 'cip_ros.device', 'cip_ros.bags'):
         logger = logging.getLogger(name)
         if not any(isinstance(h, _RclpyHandler) for h in logger.handlers):

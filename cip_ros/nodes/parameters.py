@@ -50,6 +50,7 @@ from cip_ros.core.config import (
     to_flat,
 )
 from cip_ros.core.errors import CipError, ConfigError
+from cip_ros.core.parameter_files import UnknownParameters
 
 Prepared = TypeVar('Prepared')
 
@@ -58,6 +59,23 @@ TYPES = {'double': ParameterType.PARAMETER_DOUBLE, 'integer': ParameterType.PARA
          'double_array': ParameterType.PARAMETER_DOUBLE_ARRAY}
 ROS_PARAMETERS = ('use_sim_time', 'start_type_description_service', 'qos_overrides.')
 """Parameters rclpy declares or reads itself."""
+COMPUTED_PARAMETERS = ('gains.k', 'gains.c')
+"""Parameters a node publishes (the controller's designed gains): read them, do not set them."""
+UNKNOWN_PARAMETERS = UnknownParameters()
+"""The process's report of parameters no cip_ros node declares: each named once."""
+
+
+def is_cip_parameter(name: str) -> bool:
+    """Whether a cip_ros node (or rclpy for it) declares the parameter ``name``."""
+    return name in ALL_SPECS or name.startswith(ROS_PARAMETERS) or name in COMPUTED_PARAMETERS
+
+
+def read_only(spec: ParameterSpec, node: str, runtime_changes: bool) -> bool:
+    """Whether ``node`` refuses changes of ``spec`` while it runs.
+
+    ``runtime_changes``: the node's class takes changes at all (CipNode.RUNTIME_CHANGES).
+    """
+    return not runtime_changes or spec.fixed_in(node)
 
 
 def descriptor(spec: ParameterSpec, read_only: bool) -> ParameterDescriptor:
@@ -155,11 +173,12 @@ class NodeParameters(Generic[Prepared]):
         try:
             for spec in self._specs.values():
                 node.declare_parameter(spec.name, ros_value(spec, flat[spec.name]),
-                                       descriptor(spec, fixed or spec.fixed_in(name)),
+                                       descriptor(spec, read_only(spec, name, not fixed)),
                                        ignore_override=True)
             for key, default in self._computed.items():
                 node.declare_parameter(key, default, ParameterDescriptor(
-                    name=key, description='computed by the node; read it, do not set it'))
+                    name=key, description='computed by the node; read it, do not set it'),
+                    ignore_override=True)
         except (InvalidParameterValueException, InvalidParameterTypeException,
                 ParameterException) as err:
             raise ConfigError(f'node {node.get_fully_qualified_name()}: {err}') from err
@@ -167,12 +186,10 @@ class NodeParameters(Generic[Prepared]):
         node.add_post_set_parameters_callback(self._applied)
 
     def _warn_unknown(self, name: str, given: dict[str, Any]) -> None:
-        unknown = [k for k in given if k not in ALL_SPECS
-                   and not k.startswith(ROS_PARAMETERS) and k not in self._computed]
-        for key in unknown:
-            self._node.get_logger().warning(
-                f'parameter {key!r} given to {self._node.get_fully_qualified_name()} is not a '
-                f'cip_ros parameter and is ignored{suggestion(key)} (docs/parameters.md)')
+        unknown = [k for k in given if not is_cip_parameter(k)]
+        for line in UNKNOWN_PARAMETERS.report(unknown, self._node.get_fully_qualified_name(),
+                                              suggestion):
+            self._node.get_logger().warning(line)
 
     # Runtime changes --------------------------------------------------------------------
     def _convert(self, params: list[Parameter[Any]]) -> list[Parameter[Any]]:

@@ -28,9 +28,7 @@ from typing import Any
 
 from rclpy.node import Node
 from rclpy.task import Future
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Int64
+from std_msgs.msg import Int64
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
@@ -40,10 +38,10 @@ from cip_ros.core.scenarios import get_scenario, Scenario
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import NodeStatus
 from cip_ros.nodes.logs import RateLimit
-from cip_ros.nodes.qos import INPUT_QOS, LATCHED_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.sim.session import SimSession
 from cip_ros.topics import (
+    CLOCK_TOPIC,
     ENCODER_COUNTS,
     PUSH,
     RECORDER_PROGRESS,
@@ -64,10 +62,11 @@ class PlantSim(CipNode):
     TASK = 'simulated rig'
     HARDWARE_ID = 'simulation'
     USES_SIM_TIME_IN_LOCKSTEP = False  # it publishes /clock
+    RUNTIME_CHANGES = False  # the simulated rig is built once, as a rig is
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        self.params = self.declare_config(self._prepare, fixed=True)
+        self.params = self.declare_config(self._prepare)
         config, (scenario, self.session) = self.params.config, self.params.prepared
         self.rig, self.cycles, self.gate = self.session.rig, self.session.cycles, \
             self.session.gate
@@ -79,16 +78,13 @@ class PlantSim(CipNode):
         self._clock_out = conv.ClockOut()
         self.recorder = self.session.recorder
         self._command_in = conv.StepperIn()
-        self.counts_pub = self.create_publisher(JointState, ENCODER_COUNTS.name,
-                                                LOOP_PUBLISHER_QOS)
-        self.truth_pub = self.create_publisher(JointState, TRUE_STATE.name, LOOP_PUBLISHER_QOS)
-        self.clock_pub = self.create_publisher(Clock, '/clock', 10)
-        self.subscribe(JointState, STEPPER_COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS,
-                       raw=True)
-        self.subscribe(Float64, PUSH.name, self._on_push, INPUT_QOS, raw=True)
+        self.counts_pub = self.publisher(ENCODER_COUNTS)
+        self.truth_pub = self.publisher(TRUE_STATE)
+        self.subscribe(STEPPER_COMMAND, self._on_command, raw=True)
+        self.subscribe(PUSH, self._on_push, raw=True)
         if self.lockstep:
-            self.subscribe(Int64, RECORDER_PROGRESS.name, self._on_recorder_progress,
-                           LATCHED_QOS)
+            self.clock_pub = self.publisher(CLOCK_TOPIC)
+            self.subscribe(RECORDER_PROGRESS, self._on_recorder_progress)
         self.start_diagnostics(config.diagnostics_period_s)
         if self.lockstep:
             self._timer = self.every(LOCKSTEP_WATCH_PERIOD_S, self._lockstep_watch)
@@ -158,6 +154,17 @@ class PlantSim(CipNode):
         """A fault of the simulation: stop it and end the run with an error."""
         self._finish(False, f'the simulation stops: {reason}')
 
+    def input_contested(self, reason: str) -> None:
+        """A second commander: in lock-step the run ends.
+
+        In real time, as on a rig's device, its commands stop counting and the pulse
+        generator's timeout ramps the cart to a stop.
+        """
+        if self.lockstep:
+            super().input_contested(reason)
+        else:
+            self.get_logger().error(f'{reason}; the pulse generator stops the cart')
+
     # Inputs -------------------------------------------------------------------------
     def _on_push(self, data: bytes) -> None:
         if not self.pushes.allow():
@@ -208,6 +215,10 @@ class PlantSim(CipNode):
         if self.recorder.held:
             if not self.recorder.must_hold(session.stamp_ns):  # the recorder went
                 self._publish_sample()
+            elif self.recorder.stalled(time.monotonic_ns()):
+                self.get_logger().error(f'{self.recorder.abandoned}: the run goes on without '
+                                        f'waiting for it; its bag may miss samples from here')
+                self._publish_sample()
             return
         if session.started and not self.finished.done() and self._end_if_done():
             return  # waiting for the recorder to report the last sample
@@ -249,17 +260,13 @@ class PlantSim(CipNode):
             self._publish_sample()
 
     def _pulse_event(self, event: str) -> None:
-        pulses = self.rig.pulses
-        if event == 'ramp':
-            self.get_logger().warning(
-                f'no stepper command for {pulses.silent_samples} samples '
-                f'({pulses.silent_samples * self.session.dt_ns * 1e-9:.3f} s of simulated '
-                f'time) >= safety.pulse_timeout_s: the pulse generator ramps the cart to a stop '
-                f'from {abs(pulses.velocity_m_s):.3f} m/s')
-        elif event == 'stopped':
-            self.get_logger().warning('pulse generator: cart stopped, no stepper command')
-            if self.diagnostics is not None:
-                self.diagnostics.publish()
+        self.get_logger().warning(self.session.pulse_event_text(event))
+        if event == 'stopped':
+            self.publish_status()
+
+    def run_time_ns(self) -> int:
+        """Lock-step: the current sample's simulated time; real time: the wall clock."""
+        return self.session.stamp_ns if self.lockstep else time.time_ns()
 
     def cycle_statistics(self) -> dict[str, Any]:
         """Cycles so far: applied (in time + late) and missed, fractions, latency (ms)."""

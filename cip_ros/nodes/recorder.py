@@ -27,48 +27,40 @@ has; with ``safety.stop_on_record_loss`` the controller then stops the cart.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 import json
 from pathlib import Path
 import time
 from typing import Any
 
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import AccelStamped
-from rclpy.qos import QoSProfile
 from rclpy.subscription import Subscription
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Int64
 
 from cip_ros.bags import BagFailure, BagWriter, qos_profile_yaml
 from cip_ros.bags.errors import BagError
+from cip_ros.bags.metadata import parse_run_description
 from cip_ros.conversions import stamp_of_cdr
 from cip_ros.core.config import Config
-from cip_ros.core.errors import ConfigError, MessageError
+from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health
+from cip_ros.graph.interfaces import INTERFACES, publishers_of, QOS
 from cip_ros.nodes.base import CipNode
+from cip_ros.nodes.command_line import PARAMETER_FILES
 from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.qos import (
-    DIAGNOSTICS_RECORDER_QOS,
-    LATCHED_QOS,
-    LOOP_PUBLISHER_QOS,
-    RECORDER_QOS,
-)
+from cip_ros.nodes.logs import callback_done, callback_of
+from cip_ros.nodes.run_description import package_version, RunDescriber
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import (
-    ACCEL_STAMPED,
-    CLOCK,
-    DIAGNOSTIC_ARRAY,
+    CLOCK_TOPIC,
+    DIAGNOSTICS,
     ENCODER_COUNTS,
-    JOINT_STATE,
     LOOP_TOPICS,
     RECORDER_PROGRESS,
+    SURFACE,
+    Topic,
     TRUE_STATE,
 )
 
-MESSAGE_CLASSES: dict[str, type] = {JOINT_STATE: JointState, ACCEL_STAMPED: AccelStamped,
-                                    DIAGNOSTIC_ARRAY: DiagnosticArray, CLOCK: Clock}
 GATE_PERIOD_S = 0.005
 NOT_RECORDING = 1 << 62
 """The progress a recorder that stopped recording reports: beyond every sample."""
@@ -77,28 +69,17 @@ PROGRESS_EVERY = 100
 FLUSH_TIMER_S = 0.1
 
 
-def run_metadata(text: str) -> dict[str, Any]:
-    """The run description of ``recorder.metadata_json``; ConfigError if it is no object."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ConfigError(f'recorder.metadata_json = {text!r} is not JSON: {err}') from err
-    if not isinstance(value, Mapping):
-        raise ConfigError(f'recorder.metadata_json = {text!r} must be a JSON object')
-    return dict(value)
-
-
 class Recorder(CipNode):
     """Records the graph's topics while it runs."""
 
     NAME = 'recorder'
     TASK = 'bag'
     USES_SIM_TIME_IN_LOCKSTEP = False  # its log time is the /clock it records
+    RUNTIME_CHANGES = False  # read once at start: the bag is open by then
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        # Read once at start (the bag is open by then): none can change on a running recorder.
-        self.params = self.declare_config(self._prepare, fixed=True)
+        self.params = self.declare_config(self._prepare)
         config = self.params.config.recorder
         self.sim_time = not self.realtime
         self.failed: str | None = None
@@ -109,11 +90,13 @@ class Recorder(CipNode):
         self.bag.open()
         # The sample rate lets the analysis count dropped samples without keeping every gap.
         metadata = {'sample_rate_hz': self.params.config.sample_rate_hz,
-                    **self.params.prepared, 'time_base': 'sim' if self.sim_time else 'wall'}
+                    **self.params.prepared, 'time_base': 'sim' if self.sim_time else 'wall',
+                    'package_version': package_version(),
+                    'parameter_files': json.dumps(PARAMETER_FILES) if PARAMETER_FILES else None}
         self.bag.set_metadata(metadata)
+        self._describer = RunDescriber(self, self._described)
         self._sim_now_ns = 0
-        self._progress_pub = self.create_publisher(Int64, RECORDER_PROGRESS.name, LATCHED_QOS) \
-            if self.sim_time else None
+        self._progress_pub = self.publisher(RECORDER_PROGRESS) if self.sim_time else None
         self._counts_recorded = 0
         self._newest: dict[str, int] = {}
         """Lock-step: the newest stamp recorded per loop topic."""
@@ -122,14 +105,13 @@ class Recorder(CipNode):
         self._log_time: Callable[[], int] = (
             (lambda: self._sim_now_ns) if self.sim_time else time.time_ns)
         topics = self._register_topics(config.record_diagnostics)
-        self._loop_topics = {self.resolve_topic_name(t.name) for t in LOOP_TOPICS}
+        self._loop_topics = {self.resolve_topic_name(t.name) for t in (*LOOP_TOPICS, SURFACE)}
         self._counts_topic = self.resolve_topic_name(ENCODER_COUNTS.name)
-        gate = self.resolve_topic_name(ENCODER_COUNTS.name)
         self._subs: dict[str, Subscription[Any]] = {}
-        self._pending = [(n, m) for n, m in topics if n == gate]
-        for name, msgtype in topics:
-            if name != gate:
-                self._subscribe(name, msgtype)
+        self._pending = [t for t in topics if t is ENCODER_COUNTS]
+        for topic in topics:
+            if topic is not ENCODER_COUNTS:
+                self._subscribe(topic)
         self._waited_since = time.monotonic_ns()
         self._matched_at: int | None = None
         self._gate_timer = self.every(GATE_PERIOD_S, self._open_gate)
@@ -137,33 +119,41 @@ class Recorder(CipNode):
         self.start_diagnostics(self.params.config.diagnostics_period_s)
         self.get_logger().info(f'recording {len(topics)} topics into {path} ({config.storage}, '
                                f'{"simulated" if self.sim_time else "wall-clock"} log time)')
+        if config.storage == 'sqlite3' and self.realtime:
+            self.get_logger().warning(
+                'recorder.storage = sqlite3 in real time: SQLite commits in a thread of its '
+                'own, yet a composed loop misses more samples with it than with mcap '
+                '(benchmarks/bench_recording.py); recorder.storage:=mcap is recommended')
+
+    def _described(self, values: dict[str, Any]) -> None:
+        """What a node said about the run (RunDescriber) goes into the bag."""
+        try:
+            self.bag.set_metadata(values)
+        except BagError as err:  # closed, or run.yaml cannot be written
+            self.log.error('run description', f'run description not written: {err}')
 
     @staticmethod
     def _prepare(config: Config) -> dict[str, Any]:
-        return run_metadata(config.recorder.metadata_json)
+        return parse_run_description(config.recorder.metadata_json)
 
-    def _register_topics(self, diagnostics: bool) -> list[tuple[str, str]]:
-        loop_qos = qos_profile_yaml(reliability=LOOP_PUBLISHER_QOS.reliability.name.lower(),
-                                    durability=LOOP_PUBLISHER_QOS.durability.name.lower(),
-                                    depth=LOOP_PUBLISHER_QOS.depth)
-        volatile = qos_profile_yaml(reliability='reliable', durability='volatile', depth=10)
-        topics = [(self.resolve_topic_name(t.name), t.msgtype) for t in LOOP_TOPICS
+    def _register_topics(self, diagnostics: bool) -> list[Topic]:
+        """The topics to record, each added to the bag with its publisher's QoS."""
+        topics = [t for t in (*LOOP_TOPICS, SURFACE)
                   if t is not TRUE_STATE or self.params.config.recorder.record_ground_truth]
-        extra = [('/clock', CLOCK)] if self.sim_time else []
-        if diagnostics:
-            extra.append(('/diagnostics', DIAGNOSTIC_ARRAY))
-        for name, msgtype in topics:
-            self.bag.add_topic(name, msgtype, loop_qos)
-        for name, msgtype in extra:
-            self.bag.add_topic(name, msgtype, volatile)
-        return [*topics, *extra]
+        topics += [CLOCK_TOPIC] if self.sim_time else []
+        topics += [DIAGNOSTICS] if diagnostics else []
+        for topic in topics:
+            offered = QOS[next(INTERFACES[n].publication(topic).qos  # type: ignore[union-attr]
+                               for n in publishers_of(topic))]
+            self.bag.add_topic(self.resolve_topic_name(topic.name), topic.msgtype,
+                               qos_profile_yaml(reliability=offered.reliability,
+                                                durability=offered.durability,
+                                                depth=offered.depth))
+        return topics
 
-    def _subscribe(self, name: str, msgtype: str) -> None:
-        write = self._writer(name)
-        # /diagnostics and /clock keep short queues of their own.
-        qos: QoSProfile | int = DIAGNOSTICS_RECORDER_QOS if msgtype in (DIAGNOSTIC_ARRAY, CLOCK) \
-            else RECORDER_QOS
-        self._subs[name] = self.subscribe(MESSAGE_CLASSES[msgtype], name, write, qos, raw=True)
+    def _subscribe(self, topic: Topic) -> None:
+        name = self.resolve_topic_name(topic.name)
+        self._subs[name] = self.subscribe(topic, self._writer(name), raw=True)
 
     def _writer(self, name: str) -> Callable[[bytes], None]:
         bag, log_time = self.bag, self._log_time
@@ -200,6 +190,8 @@ class Recorder(CipNode):
         # Lock-step: the plant stays within RECORDER_LEAD_NS of this (sim.pacing) and
         # ends the run once it is the last sample. A sample is in the bag once every loop
         # topic that has had a message has one of it.
+        if self.failed is not None:
+            return  # NOT_RECORDING went out: a lower value would replace it (keep last 1)
         progress = min(self._newest.values()) if self._newest else -1
         if self._progress_pub is not None and progress != self._reported:
             self._reported = progress
@@ -227,13 +219,14 @@ class Recorder(CipNode):
                    f'messages of the last flush lost)')
 
     def _lost(self, reason: str) -> None:
-        """The bag cannot be written: stop recording; the loop runs on."""
+        """The bag cannot be written: stop recording; the loop runs on.
+
+        The subscriptions stay (their messages are counted and dropped): this may run
+        inside one of their callbacks.
+        """
         self.failed = reason
         self.get_logger().error(f'recording stopped: {reason}; the bag keeps what was written '
                                 f'before (the loop runs on)')
-        for sub in self._subs.values():
-            self.destroy_subscription(sub)
-        self._subs.clear()
         if self._progress_pub is not None:  # a lock-step plant must not wait for it now
             self._progress_pub.publish(Int64(data=NOT_RECORDING))
         if self.diagnostics is not None:
@@ -260,10 +253,14 @@ class Recorder(CipNode):
                                       f'anyway')
         self._gate_timer.cancel()
         if self.failed is None:
-            for name, msgtype in self._pending:
-                self._subscribe(name, msgtype)
+            for topic in self._pending:
+                self._subscribe(topic)
         self._pending = []
         self._report_progress()  # nothing recorded yet (-1): the plant may start
+
+    def run_time_ns(self) -> int:
+        """Lock-step: the newest /clock recorded; real time: the wall clock."""
+        return self._sim_now_ns if self.sim_time else time.time_ns()
 
     def health(self) -> NodeStatus:
         """OK while recording; ERROR once the bag cannot be written."""
@@ -276,6 +273,10 @@ class Recorder(CipNode):
 
     def destroy_node(self) -> None:
         """Close the bag (metadata.yaml written) before the node goes."""
+        if not hasattr(self, 'bag'):  # the bag could not be opened: nothing to close
+            super().destroy_node()
+            return
+        previous = callback_of(self)  # the bag's own log lines are the recorder's
         try:
             self.bag.close()
             self.get_logger().info(f'bag {self.bag.path} closed: {self.bag.message_counts}')
@@ -283,6 +284,7 @@ class Recorder(CipNode):
             self.get_logger().error(f'bag {self.bag.path} could not be closed: {err}; '
                                     f'`repair {self.bag.path}` recovers what was written')
         finally:
+            callback_done(previous)
             super().destroy_node()
 
 

@@ -31,7 +31,6 @@ from typing import Any
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
 from rclpy.timer import Timer
-from sensor_msgs.msg import JointState
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
@@ -44,7 +43,6 @@ from cip_ros.device.errors import DeviceError
 from cip_ros.device.protocol import Configure
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import ENCODER_COUNTS, JOINT_POSITIONS, STEPPER_COMMAND
 
@@ -75,12 +73,9 @@ class RigBridge(CipNode, LifecycleNode):
         self._counts_out = conv.CountsOut()
         self._stepper_in = conv.StepperIn()
         self._positions_in = conv.PositionsIn()
-        self.counts_pub = self.create_lifecycle_publisher(JointState, ENCODER_COUNTS.name,
-                                                          LOOP_PUBLISHER_QOS)
-        self.subscribe(JointState, STEPPER_COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS,
-                       raw=True)
-        self.subscribe(JointState, JOINT_POSITIONS.name, self._on_position,
-                       LOOP_SUBSCRIBER_QOS, raw=True)
+        self.counts_pub = self.publisher(ENCODER_COUNTS)
+        self.subscribe(STEPPER_COMMAND, self._on_command, raw=True)
+        self.subscribe(JOINT_POSITIONS, self._on_position, raw=True)
         self.start_diagnostics(config.diagnostics_period_s)
         self.every(WATCH_PERIOD_S, self._drain)
 
@@ -205,9 +200,9 @@ class RigBridge(CipNode, LifecycleNode):
 
     def destroy_node(self) -> None:
         """Disarm (waiting for the outputs off) and close the port before the node goes."""
-        if self.lifecycle == 'active':
+        if getattr(self, 'lifecycle', None) == 'active':
             self.trigger_deactivate()
-        if self.session is not None:
+        if getattr(self, 'session', None) is not None:
             self.trigger_cleanup()
         super().destroy_node()
 

@@ -47,11 +47,10 @@ def compose(args: GraphArguments, extra: Sequence[Callable[[], Node]] = (),
     nodes = created if created is not None else []
 
     def factory(launch: NodeLaunch) -> Callable[[], Node]:
-        cls = node_class(launch)
         overrides = [Parameter(k, value=v) for k, v in launch.parameters.items()]
 
-        def make() -> Node:
-            node = cls(parameter_overrides=overrides)
+        def make() -> Node:  # the node's module is imported when it is made
+            node = node_class(launch)(parameter_overrides=overrides)
             nodes.append(node)
             return node
         return make

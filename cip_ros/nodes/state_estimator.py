@@ -18,9 +18,6 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from geometry_msgs.msg import AccelStamped
-from sensor_msgs.msg import JointState
-
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
@@ -30,7 +27,6 @@ from cip_ros.core.records import JointPositions
 from cip_ros.core.safety import check_not_future, check_stamp_order
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import input_health, NodeStatus
-from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import APPLIED_ACCELERATION, JOINT_POSITIONS, STATE_ESTIMATE
 
@@ -65,11 +61,9 @@ class StateEstimator(CipNode):
         self._applied = (-1, 0.0)  # stamp of the sample it was applied at, value
         self._pending: tuple[int, JointPositions] | None = None
         self._apply(self.params.config, self.params.prepared)
-        self.pub = self.create_publisher(JointState, STATE_ESTIMATE.name, LOOP_PUBLISHER_QOS)
-        self.subscribe(JointState, JOINT_POSITIONS.name, self._on_positions,
-                       LOOP_SUBSCRIBER_QOS, raw=True)
-        self.subscribe(AccelStamped, APPLIED_ACCELERATION.name, self._on_applied,
-                       LOOP_SUBSCRIBER_QOS, raw=True)
+        self.pub = self.publisher(STATE_ESTIMATE)
+        self.subscribe(JOINT_POSITIONS, self._on_positions, raw=True)
+        self.subscribe(APPLIED_ACCELERATION, self._on_applied, raw=True)
         self.start_diagnostics(self.params.config.diagnostics_period_s)
 
     # Parameters ----------------------------------------------------------------------

@@ -16,14 +16,12 @@ from __future__ import annotations
 import time
 from typing import Any, NamedTuple
 
-from geometry_msgs.msg import AccelStamped
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
 from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.disturbance import DisturbanceProfile
-from cip_ros.core.errors import MessageError
+from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import StepperCommand
 from cip_ros.core.safety import (
     check_sample_age,
@@ -37,7 +35,6 @@ from cip_ros.core.scenarios import get_scenario
 from cip_ros.core.stepper import CartDrive, driver_status
 from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.qos import LATCHED_QOS, LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
 from cip_ros.nodes.spin import spin_nodes
 from cip_ros.topics import (
     APPLIED_ACCELERATION,
@@ -52,8 +49,6 @@ Messages = tuple[bytes, bytes, bytes]
 """Serialised applied acceleration, disturbance and pulses of one sample."""
 WATCH_PERIOD_S = 0.005
 """How often the watchdog looks for missing commands (s); the ramp runs at the sample rate."""
-COMMANDER_CHECK_PERIOD_S = 0.1
-"""How often the publishers of ``command`` are counted (s)."""
 TRACK_EVERY = 10
 """Every how many encoder samples the cart position is compared with the issued steps."""
 SAMPLE_MEMORY_S = 0.5
@@ -97,21 +92,15 @@ class StepperDriverNode(CipNode):
         self._accel_out = conv.AccelOut()
         self._pulses_out = conv.StepperOut()
         self._apply(config, setup)
-        self.applied_pub = self.create_publisher(AccelStamped, APPLIED_ACCELERATION.name,
-                                                 LOOP_PUBLISHER_QOS)
-        self.disturbance_pub = self.create_publisher(AccelStamped, DISTURBANCE.name,
-                                                     LOOP_PUBLISHER_QOS)
-        self.pulses_pub = self.create_publisher(JointState, STEPPER_COMMAND.name,
-                                                LOOP_PUBLISHER_QOS)
-        self.subscribe(AccelStamped, COMMAND.name, self._on_command, LOOP_SUBSCRIBER_QOS,
-                       raw=True)
+        self.applied_pub = self.publisher(APPLIED_ACCELERATION)
+        self.disturbance_pub = self.publisher(DISTURBANCE)
+        self.pulses_pub = self.publisher(STEPPER_COMMAND)
+        self.subscribe(COMMAND, self._on_command, raw=True)
         # Raw: only the stamp of each sample is read (the first one is decoded once for
         # the position reference), so remembering the samples costs no deserialisation.
-        self.subscribe(JointState, JOINT_POSITIONS.name, self._on_sample, LOOP_SUBSCRIBER_QOS,
-                       raw=True)
-        self.subscribe(Bool, ARMED.name, self._on_armed, LATCHED_QOS)
+        self.subscribe(JOINT_POSITIONS, self._on_sample, raw=True)
+        self.subscribe(ARMED, self._on_armed)
         self.start_diagnostics(config.diagnostics_period_s)
-        self.every(COMMANDER_CHECK_PERIOD_S, self._count_commanders, held=True)
         if self.realtime:
             # A slow timer looks for silence; a sample-rate one paces the ramp, and runs
             # only while it does (two 1 kHz timers on one executor cost the loop latency).
@@ -120,12 +109,20 @@ class StepperDriverNode(CipNode):
             self._ramp_timer.cancel()
 
     # Parameters ----------------------------------------------------------------------
-    @staticmethod
-    def _prepare(config: Config) -> Setup:
+    def _prepare(self, config: Config) -> Setup:
         _profile(config)
         Watchdog(config.safety.command_timeout_s)
         rail = RailGuard(config.safety.soft_limit_m, config.stepper.max_acceleration_m_s2,
                          config.dt_s)
+        drive = getattr(self, 'drive', None)  # None while the node starts
+        if drive is not None and self.gate.controller_armed:
+            x, v = drive.position_m, drive.driver.velocity_m_s
+            stop = rail.stopping_point_m(x, v)
+            if abs(stop) > rail.soft_limit_m:
+                raise ConfigError(f'refused while the controller is armed: the cart (x = '
+                                  f'{x:.3f} m, v = {v:.3f} m/s) would stop at x = {stop:.3f} m, '
+                                  f'beyond safety.soft_limit_m = +-{rail.soft_limit_m:g} m; '
+                                  f'disarm first')
         return Setup(rail, config.safety.command_timeout_s,
                      int(round(config.safety.max_input_age_s * 1e9)),
                      config.safety.rereference_m)
@@ -164,7 +161,7 @@ class StepperDriverNode(CipNode):
 
     def _on_armed(self, msg: Bool) -> None:
         if self.gate.armed(conv.msg_to_armed(msg)) and self.fault is None:
-            self.get_logger().info('one commander and an armed controller: following again')
+            self.get_logger().info('the controller armed again: following commands again')
 
     def _on_command(self, data: bytes) -> None:
         try:
@@ -222,11 +219,6 @@ class StepperDriverNode(CipNode):
         self.disturbance_pub.publish(msgs[1])
 
     # Refusal and the stop ramp -----------------------------------------------------------
-    def _count_commanders(self) -> None:
-        topic = self.resolve_topic_name(COMMAND.name)
-        if self.gate.publishers(self.count_publishers(topic), topic):
-            self._refused(self.gate.refusing or '')
-
     def enter_safe_state(self, reason: str) -> None:
         """A fault: refuse every command and ramp the cart to a stop."""
         self.gate.refuse(reason)

@@ -8,7 +8,8 @@
   is a stall (a tripped controller, a dead node) that ends the run.
 - ``CLOCK_PERIOD_NS``: lock-step, how often /clock goes out.
 - ``RecorderGate``: lock-step, with a recorder that reports its progress: the plant
-  holds a sample while the recorder is more than ``RECORDER_LEAD_NS`` behind.
+  holds a sample while the recorder is more than ``RECORDER_LEAD_NS`` behind, and stops
+  waiting for a recorder that reports nothing for ``RECORDER_STALL_NS``.
 - ``HoldGate``: real time, before the start. Until a stepper command answers one of its
   samples the rig holds the pendulum at the initial state, as a hand holds it on the
   rig, and sends one encoder sample of it every ``HOLD_PERIOD_NS``.
@@ -32,6 +33,11 @@ recorder in another process must not fall behind or it loses messages."""
 
 RECORDER_DRAIN_NS = 5_000_000_000
 """Lock-step, at the end: how long to wait for the recorder to report the last sample."""
+
+RECORDER_STALL_NS = 2_000_000_000
+"""Lock-step: how long a held sample waits (steady clock) for the recorder's next report
+before the run goes on without the recorder: one that cannot write, or is blocked in its
+storage, never holds up the loop. A recorder that keeps up reports every 100 samples."""
 
 HOLD_PERIOD_NS = 100_000_000
 """Held: one encoder sample of the held pendulum this often (ns). Each one a connected
@@ -163,10 +169,14 @@ class RecorderGate:
     messages still in flight would be lost when the graph's process exits.
     """
 
-    def __init__(self, lead_ns: int = RECORDER_LEAD_NS,
-                 drain_ns: int = RECORDER_DRAIN_NS) -> None:
+    def __init__(self, lead_ns: int = RECORDER_LEAD_NS, drain_ns: int = RECORDER_DRAIN_NS,
+                 stall_ns: int = RECORDER_STALL_NS) -> None:
         self.lead_ns = lead_ns
         self.drain_ns = drain_ns
+        self.stall_ns = stall_ns
+        self.abandoned: str | None = None
+        """Why the run no longer waits for the recorder (it stalled)."""
+        self._waiting_since: int | None = None
         self.present = False
         self.recorded_ns: int | None = None
         self.held = False
@@ -182,12 +192,32 @@ class RecorderGate:
         """The recorder's progress (its newest sample's stamp, ns; -1 before any)."""
         if self.recorded_ns is None or recorded_ns > self.recorded_ns:
             self.recorded_ns = recorded_ns
+            self._waiting_since = None
 
     def must_hold(self, stamp_ns: int) -> bool:
         """Whether the sample stamped ``stamp_ns`` must wait for the recorder."""
-        if not self.present:
+        if not self.present or self.abandoned is not None:
             return False
         return self.recorded_ns is None or stamp_ns - self.recorded_ns > self.lead_ns
+
+    def stalled(self, now_ns: int) -> bool:
+        """While a sample is held: whether the recorder has kept it past ``stall_ns``.
+
+        From then on (:attr:`abandoned`) the gate holds nothing.
+        """
+        if not self.held or self.abandoned is not None or self.recorded_ns is None:
+            return False  # before its first report the recorder is still starting
+        if self._waiting_since is None:
+            self._waiting_since = now_ns
+            return False
+        waited = now_ns - self._waiting_since
+        if waited < self.stall_ns:
+            return False
+        self.abandoned = (f'the recorder has reported no progress for {waited * 1e-9:.1f} s '
+                          f'(it cannot write, or is blocked; its newest sample: '
+                          f'{self.recorded_ns * 1e-9:.3f} s, the newest sent: '
+                          f'{self.last_sent_ns * 1e-9:.3f} s)')
+        return True
 
     def hold(self, stamp_ns: int) -> bool:
         """Whether to hold the sample about to go out (else it counts as sent)."""
@@ -200,8 +230,8 @@ class RecorderGate:
 
     def behind_at_end(self, now_ns: int) -> bool:
         """At the end (steady clock ``now_ns``): whether to wait on for the recorder."""
-        if not self.present or (self.recorded_ns is not None
-                                and self.recorded_ns >= self.last_sent_ns):
+        if not self.present or self.abandoned is not None or (
+                self.recorded_ns is not None and self.recorded_ns >= self.last_sent_ns):
             return False
         if self._drain_since is None:
             self._drain_since = now_ns

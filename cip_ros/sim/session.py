@@ -157,6 +157,16 @@ class SimSession:
         return self._sent(now_ns)._replace(events=events, rejected=rejected,
                                            restart_timer=restart)
 
+    def pulse_event_text(self, event: str) -> str:
+        """The log line of a pulse-generator event of a tick (``ramp`` or ``stopped``)."""
+        pulses = self.rig.pulses
+        if event == 'ramp':
+            return (f'no stepper command for {pulses.silent_samples} samples '
+                    f'({pulses.silent_samples * self.dt_ns * 1e-9:.3f} s of simulated time) '
+                    f'>= safety.pulse_timeout_s: the pulse generator ramps the cart to a stop '
+                    f'from {abs(pulses.velocity_m_s):.3f} m/s')
+        return 'pulse generator: cart stopped, no stepper command'
+
     def _sent(self, now_ns: int) -> Tick:
         self.stamp_ns = now_ns
         self.cycles.sample(now_ns)

@@ -122,12 +122,25 @@ def build_config(base: Config, overrides: Sequence[tuple[str, Any]]) -> Config:
 
 
 def initial_state(scenario: Scenario, overrides: Sequence[tuple[str, Any]]) -> PlantState:
-    """The scenario's initial state with the ``initial.*`` overrides."""
+    """The scenario's initial state with the ``initial.*`` overrides (finite numbers)."""
     state = list(scenario.initial_state)
     for name, value in overrides:
         if name in INITIAL_NAMES:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                    not math.isfinite(value):
+                raise ConfigError(f'{name} = {value!r} is not a finite number')
             state[INITIAL_NAMES.index(name)] = float(value)
     return PlantState(*state)
+
+
+def check_spec(spec: RunSpec) -> None:
+    """Raise ConfigError (parameter, value, limit) if the spec's overrides are invalid.
+
+    The checks :func:`run_one` makes first, without the run: a sweep makes them for every
+    run before it starts any.
+    """
+    build_config(spec.base, spec.overrides)
+    initial_state(spec.scenario, spec.overrides)
 
 
 def run_one(spec: RunSpec) -> Row:

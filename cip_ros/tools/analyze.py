@@ -26,13 +26,14 @@ from cip_ros.analysis import (
 )
 from cip_ros.analysis.indices import STATE_TOPICS
 from cip_ros.core.errors import CipError
+from cip_ros.tools.arguments import check_output_file, check_output_folder, finite
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``analyze``."""
     parser = argparse.ArgumentParser(prog='analyze', description=__doc__.splitlines()[0])
     parser.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 bag folders')
-    parser.add_argument('--window', nargs=2, type=float, metavar=('START', 'END'),
+    parser.add_argument('--window', nargs=2, type=finite, metavar=('START', 'END'),
                         help='time window of the indices (s on the run time axis)')
     parser.add_argument('--state', choices=tuple(STATE_TOPICS),
                         help='topic the indices are computed from (default: the ground truth '
@@ -60,6 +61,12 @@ def main(argv: list[str] | None = None) -> int:
         if window is not None and not window[1] > window[0]:
             msg = f'--window END ({window[1]}) must be greater than START ({window[0]})'
             raise CipError(msg)
+        # Checked before the bags are read: a long analysis should not end in a write error.
+        for option, path in (('--csv', args.csv), ('--markdown', args.markdown)):
+            if path:
+                check_output_file(Path(path), option)
+        if args.figures:
+            check_output_folder(Path(args.figures), '--figures')
         for bag in args.bags:
             run = load_run(bag)
             runs.append(run)

@@ -42,7 +42,14 @@ from cip_ros.studies.calibration import (
     Setup,
 )
 from cip_ros.studies.engine import Engine, ProgressLine
-from cip_ros.tools.arguments import duration, workers
+from cip_ros.tools.arguments import (
+    check_output_folder,
+    duration,
+    make_output_folder,
+    period,
+    seed,
+    workers,
+)
 from cip_ros.tools.sweep import base_config
 
 HELD_OUT = ('smc_0.5', 'smc_0.7')
@@ -68,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help='runs per experiment a stage-2 score averages (default 2)')
     parser.add_argument('--final-perturbations', type=int, default=4,
                         help='runs per experiment of the reported numbers (default 4)')
-    parser.add_argument('--seed', type=int, default=1, help='Sobol scrambling seed')
+    parser.add_argument('--seed', type=seed, default=1, help='Sobol scrambling seed')
     parser.add_argument('--params', action='append', default=[], metavar='FILE',
                         help='parameters file over config/cip_ros.yaml (repeatable)')
     parser.add_argument('--out', default='reports/calibration', help='report folder')
@@ -84,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "paper's numbers are for 50 s")
     parser.add_argument('--workers', type=workers, help='local processes (default: every core)')
     parser.add_argument('--scheduler', metavar='ADDRESS', help='Dask scheduler address')
-    parser.add_argument('--progress', type=float, default=30.0,
+    parser.add_argument('--progress', type=period, default=30.0,
                         help='seconds between progress lines (default 30)')
     return parser
 
@@ -95,6 +102,13 @@ def _check(args: argparse.Namespace) -> None:
         if getattr(args, name) < low:
             raise ConfigError(f'--{name.replace("_", "-")} {getattr(args, name)} must be at '
                               f'least {low}')
+
+
+def _config_target(args: argparse.Namespace) -> Path:
+    """Where rig_like.yaml and nuts_on_tip.yaml go."""
+    if args.config_dir:
+        return Path(args.config_dir)
+    return Path(args.out) if args.fit_estimator else config_dir()
 
 
 def rounded(params: Mapping[str, float | int]) -> dict[str, float | int]:
@@ -238,6 +252,21 @@ def write_configs(directory: Path, base: Config, fit: Fit) -> list[Path]:
     return [rig, nuts]
 
 
+def _output_folders(args: argparse.Namespace) -> tuple[Path, Path]:
+    """The report and configuration folders, made (ConfigError if one cannot be).
+
+    Both are written only at the end, after hours of work: made now, once both are known
+    to be possible.
+    """
+    out, target = Path(args.out), _config_target(args)
+    folders = ((out, '--out'), (target, '--config-dir'))
+    for folder, what in folders:
+        check_output_folder(folder, what)
+    for folder, what in folders:
+        make_output_folder(folder, what)
+    return out, target
+
+
 def main(argv: list[str] | None = None) -> int:
     """Calibrate; exit 2 on a bad argument or configuration."""
     args = build_parser().parse_args(argv)
@@ -251,8 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.duration is not None:
             setup = replace(setup, experiments=tuple(
                 replace(e, duration_s=args.duration) for e in setup.experiments))
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        out, target = _output_folders(args)
         with Engine(args.workers, args.scheduler) as engine:
             progress = ProgressLine('calibrate', args.progress)
             fit, held = calibrate(setup, engine, samples=args.samples,
@@ -282,15 +310,18 @@ def main(argv: list[str] | None = None) -> int:
                'final_perturbations': args.final_perturbations,
                'duration_s': max(e.duration_s for e in setup.experiments)}
     text = report(setup, fit, final, default, held, held_score, context)
-    (out / 'calibration.md').write_text(text)
-    (out / 'calibration.json').write_text(json.dumps({
-        'params': fit.params, 'objective': final.objective, 'values': final.values,
-        'default_values': default.values, 'held_out_params': held.params if held else None,
-        'held_out_values': held_score.values if held_score else None, **context}, indent=2,
-        default=str))
-    target = Path(args.config_dir) if args.config_dir else out if args.fit_estimator \
-        else config_dir()
-    paths = write_configs(target, base, fit)
+    try:
+        (out / 'calibration.md').write_text(text)
+        (out / 'calibration.json').write_text(json.dumps({
+            'params': fit.params, 'objective': final.objective, 'values': final.values,
+            'default_values': default.values,
+            'held_out_params': held.params if held else None,
+            'held_out_values': held_score.values if held_score else None, **context},
+            indent=2, default=str))
+        paths = write_configs(target, base, fit)
+    except OSError as err:
+        print(f'calibrate: error: cannot write the results: {err}', file=sys.stderr)
+        return 2
     print(f'calibrate: objective {final.objective:.4f} in {context["wall_s"]:.0f} s; wrote '
           f'{out / "calibration.md"}, ' + ', '.join(str(p) for p in paths))
     return 0

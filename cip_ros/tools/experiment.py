@@ -39,8 +39,8 @@ from rclpy.node import Node
 
 from cip_ros.analysis import analyze_run, load_run, plot_runs, RunAnalysis, RunData, to_csv
 from cip_ros.analysis.tables import format_number
-from cip_ros.core.config import load_config
-from cip_ros.core.errors import CipError
+from cip_ros.core.config import Config, load_config, read_yaml
+from cip_ros.core.errors import CipError, ConfigError
 from cip_ros.core.paper import paper_row
 from cip_ros.core.runner import run_closed_loop, with_controller
 from cip_ros.core.scenarios import config_dir, get_scenario
@@ -48,7 +48,13 @@ from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
 from cip_ros.nodes.spin import spin_nodes
-from cip_ros.tools.arguments import duration, MAX_GRAPH_DURATION_S, workers
+from cip_ros.tools.arguments import (
+    check_output_folder,
+    duration,
+    MAX_GRAPH_DURATION_S,
+    period,
+    workers,
+)
 from cip_ros.topics import JOINT_POSITIONS
 
 RIG_LIKE_FILE = config_dir() / 'rig_like.yaml'
@@ -349,6 +355,52 @@ def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[R
     return report
 
 
+REPORT_FILES = ('report.md', 'results.json', 'bags')
+"""What an experiment report folder holds: one of them marks a folder ``--out`` may replace."""
+
+
+def prepare_out(out: Path) -> None:
+    """Replace the report folder ``out`` by an empty one with ``bags/``.
+
+    Raises
+    ------
+    ConfigError
+        If ``out`` cannot be written, or is a folder that is not a report (holds other
+        files, or the current folder): such a folder is not deleted.
+    """
+    check_output_folder(out, '--out')
+    try:
+        if out.is_dir():
+            here = Path.cwd().resolve()
+            if out.resolve() == here or out.resolve() in here.parents:
+                raise ConfigError(f'--out {out} holds the current folder; name a report '
+                                  f'folder')
+            if any(out.iterdir()) and not any((out / f).exists() for f in REPORT_FILES):
+                raise ConfigError(f'--out {out} holds files but no experiment report '
+                                  f'({", ".join(REPORT_FILES)}); name a new folder')
+            shutil.rmtree(out)
+        (out / 'bags').mkdir(parents=True)
+    except OSError as err:
+        raise ConfigError(f'cannot make --out {out}: {err.strerror or err}') from err
+
+
+def check_params(params_file: Path, rig_like: bool) -> None:
+    """Raise ConfigError unless the parameters file (and the rig-like one) can run.
+
+    Checked before any run starts, as the nodes take it (a ROS 2 parameters file: node
+    names mapped to ``ros__parameters`` blocks) and as the ideal-sensor runs read it.
+    """
+    config: Config | None = None
+    for path in [params_file, *([RIG_LIKE_FILE] if rig_like else [])]:
+        document = read_yaml(path, 'parameters file')
+        if document is not None and not (isinstance(document, Mapping) and all(
+                isinstance(block, Mapping) and isinstance(block.get('ros__parameters'), Mapping)
+                for block in document.values())):
+            raise ConfigError(f'parameters file {path} must map node names to blocks with '
+                              f'ros__parameters (a ROS 2 parameters file)')
+        config = load_config(path, config)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``experiment``."""
     parser = argparse.ArgumentParser(prog='experiment', description=__doc__.splitlines()[0])
@@ -362,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     parser.add_argument('--duration', type=duration(MAX_GRAPH_DURATION_S),
                         help='shorten (or lengthen) every run (s)')
-    parser.add_argument('--progress', type=float, default=5.0,
+    parser.add_argument('--progress', type=period, default=5.0,
                         help='seconds between progress lines')
     parser.add_argument('--rig-like', action='store_true',
                         help=f'also run every experiment on the rig-like plant (config/'
@@ -386,10 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     params_file = Path(args.params) if args.params else config_dir() / 'cip_ros.yaml'
     out = Path(args.out)
     try:
-        load_config(params_file)
-        if out.exists():
-            shutil.rmtree(out)
-        (out / 'bags').mkdir(parents=True)
+        check_params(params_file, args.rig_like)
+        prepare_out(out)
         runs: dict[str, RunData] = {}
         analyses: dict[str, RunAnalysis] = {}
         ideal: dict[str, dict[str, float]] = {}

@@ -21,7 +21,7 @@ from cip_ros.core.errors import CipError
 from cip_ros.core.paper import paper_row
 from cip_ros.core.runner import run_closed_loop, SENSOR_MODES, with_controller
 from cip_ros.core.scenarios import config_dir, load_scenarios
-from cip_ros.tools.arguments import duration, MAX_OFFLINE_DURATION_S
+from cip_ros.tools.arguments import duration, MAX_OFFLINE_DURATION_S, parameter
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help='scenario name from scenarios.yaml (default: stabilization)')
     parser.add_argument('--controller', choices=('ilqr', 'smc', 'both'), default='both',
                         help='controller to run (default: both)')
-    parser.add_argument('--alpha', type=float, help='reaching-law power, 0 < alpha < 1')
+    parser.add_argument('--alpha', type=parameter('alpha'),
+                        help='reaching-law power, 0 < alpha < 1')
     parser.add_argument('--sensors', choices=SENSOR_MODES, default='encoders',
                         help='quantised encoders + estimator, or the ideal true state')
     parser.add_argument('--config', help='ROS parameters file (default: config/cip_ros.yaml)')

@@ -12,7 +12,10 @@ encoder readings, as a rig computes them, the same on the true state, the peak |
 it balanced) and figures (heat maps over two grid axes, lines over one, the share of runs
 that balance over the first sampled parameter). Locally it uses every core; with
 ``--scheduler`` the same runs go to a Dask distributed cluster, whose workers need cip_ros
-installed. Exit codes: 0 done, 2 bad arguments or configuration.
+installed. Every run's parameters are checked before the first run starts: one invalid
+value (``--grid alpha=1.5``) stops the sweep with its reason. Exit codes: 0 done (runs that
+fell included), 1 some runs failed (the first one's reason is printed, every one's is in
+the table's error column), 2 bad arguments, configuration or output folder.
 """
 
 from __future__ import annotations
@@ -32,10 +35,18 @@ from cip_ros.core.config import Config, load_config
 from cip_ros.core.errors import CipError, ConfigError
 from cip_ros.core.runner import SENSOR_MODES
 from cip_ros.core.scenarios import config_dir, load_scenarios
-from cip_ros.studies.engine import Engine, ProgressLine, Row, rows_table, RunSpec
+from cip_ros.studies.engine import check_spec, Engine, ProgressLine, Row, rows_table, RunSpec
 from cip_ros.studies.figures import sweep_figures
 from cip_ros.studies.grid import expand, parse_axis, parse_sampled
-from cip_ros.tools.arguments import duration, MAX_OFFLINE_DURATION_S, workers
+from cip_ros.tools.arguments import (
+    duration,
+    make_output_folder,
+    MAX_OFFLINE_DURATION_S,
+    period,
+    seed,
+    whole,
+    workers,
+)
 
 MAX_RUNS = 1_000_000
 """Most runs one sweep takes (a typo in a count should not start years of work)."""
@@ -53,9 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--sample', action='append', default=[], metavar='NAME=DIST:A:B',
                         help='Monte Carlo parameter: uniform, loguniform, normal or integers '
                              '(repeatable)')
-    parser.add_argument('--samples', type=int, default=0,
+    parser.add_argument('--samples', type=whole(0, MAX_RUNS), default=0,
                         help='draws per grid point of the --sample parameters')
-    parser.add_argument('--seed', type=int, default=0, help='seed of the draws (default 0)')
+    parser.add_argument('--seed', type=seed, default=0, help='seed of the draws (default 0)')
     parser.add_argument('--controller', choices=('ilqr', 'smc'),
                         help='controller_type for every run (default: the parameters file)')
     parser.add_argument('--sensors', choices=SENSOR_MODES, default='encoders')
@@ -71,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--workers', type=workers, help='local processes (default: every core)')
     parser.add_argument('--scheduler', metavar='ADDRESS',
                         help='run on the Dask distributed scheduler at ADDRESS')
-    parser.add_argument('--progress', type=float, default=5.0,
+    parser.add_argument('--progress', type=period, default=5.0,
                         help='seconds between progress lines (default 5)')
     parser.add_argument('--no-figures', action='store_true', help='write the table only')
     return parser
@@ -113,7 +124,38 @@ def build_specs(args: argparse.Namespace) -> tuple[list[RunSpec], Any, Any]:
     window = _window(args.window)
     specs = [RunSpec(base, scenarios[args.scenario], fixed + point, args.sensors,
                      args.duration, window) for point in points]
+    check_specs(specs)
     return specs, axes, sampled
+
+
+def _point(spec: RunSpec) -> str:
+    """`` (alpha=0.5, k_sw=2)``: the run's parameters, or '' for a run of the defaults."""
+    return f' ({", ".join(f"{k}={v!r}" for k, v in spec.overrides)})' if spec.overrides else ''
+
+
+def check_specs(specs: Sequence[RunSpec]) -> None:
+    """Raise ConfigError, naming the first invalid run and how many are, if any run is.
+
+    Every run is checked before any starts: a value out of range would otherwise fail its
+    run only, and the sweep would end as if it had done its work.
+    """
+    first: tuple[int, RunSpec, ConfigError] | None = None
+    invalid = 0
+    for index, spec in enumerate(specs, start=1):
+        try:
+            check_spec(spec)
+        except ConfigError as err:
+            invalid += 1
+            if first is None:
+                first = index, spec, err
+    if first is not None:
+        index, spec, reason = first
+        if len(specs) == 1:
+            raise ConfigError(f'{reason} in the only run{_point(spec)}; it was not started') \
+                from reason
+        raise ConfigError(f'{reason} in run {index} of {len(specs)}{_point(spec)}; {invalid} '
+                          f'of the {len(specs)} runs have invalid parameters, none was started') \
+            from reason
 
 
 def write_table(rows: Sequence[Row], path: Path) -> None:
@@ -131,9 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format='%(levelname)s %(name)s: %(message)s')
     try:
-        specs, axes, sampled = build_specs(args)
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        specs, axes, sampled = build_specs(args)
+        make_output_folder(out, '--out')
         start = time.perf_counter()
         with Engine(args.workers, args.scheduler) as engine:
             where = args.scheduler or f'{engine.workers} local process(es)'
@@ -143,16 +185,26 @@ def main(argv: list[str] | None = None) -> int:
     except CipError as err:
         print(f'sweep: error: {err}', file=sys.stderr)
         return 2
-    write_table(rows, out / 'sweep.csv')
-    figures = [] if args.no_figures else sweep_figures(rows, axes, sampled, out)
-    failed = sum(1 for r in rows if r['error'])
+    failed = [(k, r) for k, r in enumerate(rows, start=1) if r['error']]
     fell = sum(1 for r in rows if not r['error'] and r['balanced'] == 0.0)
-    (out / 'sweep.json').write_text(json.dumps({
-        'command': ['sweep', *(argv if argv is not None else sys.argv[1:])],
-        'runs': len(rows), 'failed': failed, 'fell': fell, 'wall_time_s': wall,
-        'figures': [p.name for p in figures]}, indent=2))
-    print(f'sweep: {len(rows)} runs in {wall:.1f} s ({fell} fell, {failed} failed): '
+    try:
+        write_table(rows, out / 'sweep.csv')
+        figures = [] if args.no_figures else sweep_figures(rows, axes, sampled, out)
+        (out / 'sweep.json').write_text(json.dumps({
+            'command': ['sweep', *(argv if argv is not None else sys.argv[1:])],
+            'runs': len(rows), 'failed': len(failed), 'fell': fell, 'wall_time_s': wall,
+            'figures': [p.name for p in figures]}, indent=2))
+    except OSError as err:
+        print(f'sweep: error: cannot write the results in {out}: {err.strerror or err}',
+              file=sys.stderr)
+        return 2
+    print(f'sweep: {len(rows)} runs in {wall:.1f} s ({fell} fell, {len(failed)} failed): '
           f'{out / "sweep.csv"}' + ''.join(f', {p.name}' for p in figures))
+    if failed:
+        index, row = failed[0]
+        print(f'sweep: {len(failed)} of {len(rows)} runs failed; the first, run {index}'
+              f'{_point(specs[index - 1])}: {row["error"]}', file=sys.stderr)
+        return 1
     return 0
 
 

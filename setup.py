@@ -10,13 +10,13 @@ PACKAGE = 'cip_ros'
 
 
 def programs() -> dict[str, str]:
-    """The executables of cip_ros/programs.py (read, not imported: setup runs without deps)."""
-    tree = ast.parse((Path(__file__).parent / PACKAGE / 'programs.py').read_text())
+    """The executables of cip_ros/tools/programs.py (read: setup runs without its deps)."""
+    tree = ast.parse((Path(__file__).parent / PACKAGE / 'tools' / 'programs.py').read_text())
     for node in tree.body:
         if isinstance(node, ast.Assign) and any(
                 isinstance(t, ast.Name) and t.id == 'PROGRAMS' for t in node.targets):
             return dict(ast.literal_eval(node.value))
-    raise RuntimeError('cip_ros/programs.py defines no PROGRAMS')
+    raise RuntimeError('cip_ros/tools/programs.py defines no PROGRAMS')
 
 
 EXECUTABLES = programs()
@@ -25,7 +25,7 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
-    package_data={PACKAGE: ['py.typed', 'nodes/*.xml']},
+    package_data={PACKAGE: ['py.typed', 'ros/*.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
@@ -45,6 +45,6 @@ setup(
     description='Cart inverted pendulum balancing (ILQR / integral SMC) as ROS 2 nodes',
     license='Apache-2.0',
     entry_points={
-        'console_scripts': [f'{name} = cip_ros.programs:{name}' for name in EXECUTABLES],
+        'console_scripts': [f'{name} = cip_ros.tools.programs:{name}' for name in EXECUTABLES],
     },
 )

@@ -31,7 +31,7 @@ from cip_ros.analysis.synthetic import (
     TopicValues,
 )
 from cip_ros.bags.writer import BagWriter, ros_typestore
-from cip_ros.topics import DIAGNOSTIC_ARRAY, LOOP_TOPICS
+from cip_ros.graph.topics import DIAGNOSTIC_ARRAY, LOOP_TOPICS
 
 RATE_HZ = 1000.0
 VARIANTS = (('mcap', 'none'), ('mcap', 'zstd'), ('sqlite3', 'none'))

@@ -35,7 +35,7 @@ from rclpy.node import Node
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
-from cip_ros.nodes.spin import spin_nodes
+from cip_ros.ros.spin import spin_nodes
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')

@@ -150,7 +150,7 @@ def run_echo(seconds: float, host_mode: str) -> dict[str, Any]:
 
 
 def run_rig(seconds: float, drift_ppm: float) -> dict[str, Any]:
-    proc, path = _start([sys.executable, '-m', 'cip_ros.device.virtual_rig',
+    proc, path = _start([sys.executable, '-m', 'cip_ros.tools.virtual_rig',
                          '--clock-drift-ppm', str(drift_ppm)])
     link = SerialLink(path, stale_after_ms=0.0)
     link.open()

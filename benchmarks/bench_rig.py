@@ -75,7 +75,7 @@ def run(seconds: float, handoff: str, domain: int, logdir: Path,
     trace = logdir / f'trace_{handoff}_{domain}.csv'
     device = ['chrt', '-f', '20'] if priority else []
     host = ['nice', '-n', '-10'] if priority else []
-    rig = subprocess.Popen([*device, sys.executable, '-m', 'cip_ros.device.virtual_rig',
+    rig = subprocess.Popen([*device, sys.executable, '-m', 'cip_ros.tools.virtual_rig',
                             '--hold', '--trace', str(trace)], stdout=subprocess.PIPE, text=True)
     assert rig.stdout is not None
     port = rig.stdout.readline().strip()

@@ -37,8 +37,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from cip_ros.core.stats import percentile
-from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
-from cip_ros.nodes.transport import choose_transport
+from cip_ros.ros.qos import LOOP_PUBLISHER_QOS, LOOP_SUBSCRIBER_QOS
+from cip_ros.ros.transport import choose_transport
 
 HOPS = 5
 RATE_HZ = 1000.0

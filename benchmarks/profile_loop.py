@@ -27,10 +27,10 @@ os.environ['CIP_ROS_PROFILE'] = '1'
 from rclpy.node import Node  # noqa: E402
 
 from cip_ros.graph.description import GraphArguments  # noqa: E402
-from cip_ros.nodes.base import CALLBACK_CPU  # noqa: E402
 from cip_ros.nodes.plant_sim import PlantSim  # noqa: E402
 from cip_ros.nodes.sim_graph import compose, plant_finished  # noqa: E402
-from cip_ros.nodes.spin import spin_nodes  # noqa: E402
+from cip_ros.ros.base import CALLBACK_CPU  # noqa: E402
+from cip_ros.ros.spin import spin_nodes  # noqa: E402
 
 
 def _cpu_s() -> float:

@@ -140,9 +140,10 @@ $(BUILD)/board/obj/%.o: %.c $(IMG_HDR)
 	@mkdir -p $(dir $@)
 	$(ARM_CC) $(IMG_CFLAGS) $(BOARD_DEFS) -c -o $@ $<
 
+# USART_TX_SYNC: QEMU's USART sends synchronously (boards/stm32f4_usart.c).
 $(BUILD)/qemu/obj/%.o: %.c $(IMG_HDR)
 	@mkdir -p $(dir $@)
-	$(ARM_CC) $(IMG_CFLAGS) $(QEMU_DEFS) -c -o $@ $<
+	$(ARM_CC) $(IMG_CFLAGS) -DUSART_TX_SYNC $(QEMU_DEFS) -c -o $@ $<
 
 $(BUILD)/board/cip_board.elf: $(BOARD_OBJ) boards/stm32f4.ld boards/nucleo_f446re/memory.ld
 	$(ARM_CC) $(IMG_LDFLAGS) -Lboards/nucleo_f446re -Wl,-Map=$(BUILD)/board/cip_board.map \

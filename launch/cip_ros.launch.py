@@ -10,7 +10,7 @@ For a rig, rig.launch.py. ``ros2 launch cip_ros cip_ros.launch.py --show-args`` 
 every argument.
 """
 
-from cip_ros.launching import launch_description
+from cip_ros.ros.launching import launch_description
 
 
 def generate_launch_description():

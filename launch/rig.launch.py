@@ -9,7 +9,7 @@ and configured) and then activated (armed) as soon as it starts. docs/rig.md is 
 bring-up.
 """
 
-from cip_ros.launching import launch_description
+from cip_ros.ros.launching import launch_description
 
 
 def generate_launch_description():

@@ -28,10 +28,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from cip_ros.conversions import AccelIn, msg_to_health, ns_to_stamp, StateIn, StepperIn
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import HealthReport
-from cip_ros.nodes.qos import RECORDER_QOS
+from cip_ros.ros.conversions import AccelIn, msg_to_health, ns_to_stamp, StateIn, StepperIn
+from cip_ros.ros.qos import RECORDER_QOS
 
 ROOT = Path(__file__).resolve().parents[1]
 _next_domain = [10 + os.getpid() % 50]
@@ -193,7 +193,7 @@ def _compose_main(argv: list[str]) -> int:
 
     from cip_ros.graph.description import CLASSES
     from cip_ros.nodes.plant_sim import PlantSim
-    from cip_ros.nodes.spin import spin_nodes
+    from cip_ros.ros.spin import spin_nodes
 
     cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
     classes = []

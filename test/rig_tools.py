@@ -36,7 +36,7 @@ import time
 from cip_ros.core.config import Config
 from cip_ros.core.records import PlantState
 from cip_ros.device.trace import TraceFollower, TraceRow
-from cip_ros.device.virtual_rig import DeviceCore, Faults, Reported, VirtualRig
+from cip_ros.device.virtual import DeviceCore, Faults, Reported, VirtualRig
 
 STEPS_PER_M = 80_000
 PAPER_START = PlantState(0.036, 0.0, 0.124, 0.0)
@@ -49,7 +49,7 @@ DEVICE_RT_PRIORITY = 20
 """The SCHED_FIFO priority of the virtual device, when it may be raised (it sleeps
 between ticks: at most a few per cent of a core)."""
 MODULES = {'rig_bridge': 'cip_ros.nodes.rig_bridge', 'rig_graph': 'cip_ros.nodes.rig_graph',
-           'virtual_rig': 'cip_ros.device.virtual_rig'}
+           'virtual_rig': 'cip_ros.tools.virtual_rig'}
 
 
 class ThreadRig:

@@ -34,8 +34,8 @@ from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import BagWriter, ros_typestore
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.paper import TABLE_II, TABLE_III
+from cip_ros.graph.wire import parse_message
 from cip_ros.tools import analyze
-from cip_ros.wire import parse_message
 
 JS = 'sensor_msgs/msg/JointState'
 AS = 'geometry_msgs/msg/AccelStamped'

@@ -32,7 +32,7 @@ from cip_ros.analysis.synthetic import (
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import BagWriter, ros_typestore
 from cip_ros.core.metrics import compute_metrics
-from cip_ros.topics import LOOP_TOPICS
+from cip_ros.graph.topics import LOOP_TOPICS
 
 RATE_HZ = 500.0
 N = 10_000  # 20 s

@@ -33,13 +33,11 @@ from rosbags.serde import SerdeError
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64, Int64
 
-from cip_ros import conversions as conv
-from cip_ros import wire
 from cip_ros.bags.writer import BagWriter, ros_typestore
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
-from cip_ros.nodes.qos import INPUT_QOS, LATCHED_QOS
-from cip_ros.topics import (
+from cip_ros.graph import wire
+from cip_ros.graph.topics import (
     ARMED,
     CART_ENCODER,
     CART_JOINT,
@@ -54,6 +52,8 @@ from cip_ros.topics import (
     resolve,
     STEPPER_JOINT,
 )
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.qos import INPUT_QOS, LATCHED_QOS
 
 STORE = ros_typestore()
 STAMP_NS = 1_234_567_891_234

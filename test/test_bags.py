@@ -22,10 +22,10 @@ import yaml
 
 from cip_ros.analysis import load_run
 from cip_ros.analysis.synthetic import accel_stamped_cdr, joint_state_cdr
-from cip_ros.bags import repair
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.repair import repair_bag
 from cip_ros.bags.writer import BagWriter, MetadataValue, qos_profile_yaml, ros_typestore
+from cip_ros.tools import repair
 
 ROOT = Path(__file__).resolve().parents[1]
 JS = 'sensor_msgs/msg/JointState'

@@ -1,8 +1,8 @@
 """Bad command-line input to every executable: one line naming it, a non-zero exit.
 
-Every executable of the package (cip_ros.programs) is run as a subprocess with each class of bad
-input that applies to it: a missing file, a folder where a file is wanted, a file that is
-not UTF-8, YAML that is not YAML, not a mapping or of the wrong shape, an output path
+Every executable of the package (cip_ros.tools.programs) is run as a subprocess with each
+class of bad input that applies to it: a missing file, a folder where a file is wanted, a
+file that is not UTF-8, YAML that is not YAML, not a mapping or of the wrong shape, an output path
 that cannot be one, an unknown option, an option without its value, a number out of
 range. Each must end with a non-zero exit status, without a traceback, in a few lines
 that name what was wrong. The node executables get their bad input through ``--ros-args``
@@ -34,13 +34,14 @@ from cip_ros.analysis.synthetic import accel_stamped_cdr
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import BagWriter
 from cip_ros.core import config as config_module
+from cip_ros.core import paths
 from cip_ros.core.config import ALL_SPECS, check_value, Config, node_specs, read_yaml
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.scenarios import get_scenario, load_scenarios
-from cip_ros.programs import PROGRAMS
 from cip_ros.studies import engine as engine_module
 from cip_ros.studies.engine import check_spec, RunSpec
 from cip_ros.tools import arguments, calibrate, experiment, sweep
+from cip_ros.tools.programs import PROGRAMS
 
 BIN = Path(sys.executable).parent
 MAX_ERROR_LINES = 3
@@ -51,7 +52,7 @@ POOL_SIZE = 3
 
 
 def executables() -> dict[str, str]:
-    """Every executable of the package (cip_ros.programs, from which setup.py makes them)."""
+    """Every executable of the package (cip_ros.tools.programs, from which setup.py makes them)."""
     return dict(PROGRAMS)
 
 
@@ -525,25 +526,25 @@ def test_output_folders_are_checked_before_the_work(tmp_path: Path,
     a_file = tmp_path / 'a_file'
     a_file.write_text('x')
     with pytest.raises(ConfigError, match=r'^--out .*a_file is a file, not a folder$'):
-        arguments.check_output_folder(a_file, '--out')
+        paths.check_output_folder(a_file, '--out')
     with pytest.raises(ConfigError, match=r'a_file/b/c: .*a_file is a file, not a folder$'):
-        arguments.check_output_folder(a_file / 'b' / 'c', '--out')
-    arguments.check_output_folder(tmp_path / 'new' / 'deeper', '--out')
+        paths.check_output_folder(a_file / 'b' / 'c', '--out')
+    paths.check_output_folder(tmp_path / 'new' / 'deeper', '--out')
     assert not (tmp_path / 'new').exists()
-    made = arguments.make_output_folder(tmp_path / 'new' / 'deeper', '--out')
+    made = paths.make_output_folder(tmp_path / 'new' / 'deeper', '--out')
     assert made.is_dir()
-    monkeypatch.setattr(arguments.os, 'access', lambda path, mode: False)
+    monkeypatch.setattr(paths.os, 'access', lambda path, mode: False)
     with pytest.raises(ConfigError, match=r'cannot write in .* \(permission denied or a '
                                           r'read-only file system\)'):
-        arguments.check_output_folder(tmp_path / 'other', '--figures')
+        paths.check_output_folder(tmp_path / 'other', '--figures')
 
 
 def test_output_files_are_checked_before_the_work(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match='--csv .* is a folder, not a file'):
-        arguments.check_output_file(tmp_path, '--csv')
+        paths.check_output_file(tmp_path, '--csv')
     with pytest.raises(ConfigError, match=r'--csv .*: the folder .*missing does not exist'):
-        arguments.check_output_file(tmp_path / 'missing' / 'a.csv', '--csv')
-    arguments.check_output_file(tmp_path / 'a.csv', '--csv')
+        paths.check_output_file(tmp_path / 'missing' / 'a.csv', '--csv')
+    paths.check_output_file(tmp_path / 'a.csv', '--csv')
 
 
 def test_calibrate_checks_both_folders_before_stage_1(

@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from cip_ros.programs import PROGRAMS
+from cip_ros.tools.programs import PROGRAMS
 from cip_ros.tools.reference import PAGES, stale
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,9 +14,9 @@ import reference_loop as ref
 
 from cip_ros.analysis import load_run
 from cip_ros.graph.description import GraphArguments
+from cip_ros.graph.topics import LOOP_TOPICS
 from cip_ros.nodes.sim_graph import compose, plant_finished
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import LOOP_TOPICS
+from cip_ros.ros.spin import spin_nodes
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])

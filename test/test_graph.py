@@ -36,7 +36,7 @@ from cip_ros.core.design import design_sliding_surface
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
-from cip_ros.programs import PROGRAMS
+from cip_ros.tools.programs import PROGRAMS
 
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
 
@@ -210,7 +210,7 @@ def test_bad_parameter_file_exits_nonzero_with_reason(tmp_path: Path) -> None:
 
 def test_every_node_of_the_graph_is_an_installed_executable() -> None:
     setup = (ROOT / 'setup.py').read_text()
-    assert "f'{name} = cip_ros.programs:{name}' for name in EXECUTABLES" in setup
+    assert "f'{name} = cip_ros.tools.programs:{name}' for name in EXECUTABLES" in setup
     for rig in (False, True):
         for node in describe(GraphArguments(sim=not rig, record=True)):
             assert PROGRAMS.get(node.executable) == f"{node.node_class.split(':')[0]}:main", \

@@ -39,22 +39,22 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import ALL_SPECS, Config, ParameterSpec
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.records import StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
 from cip_ros.graph.description import GraphArguments
-from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.encoder_driver import EncoderDriver
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.recorder import Recorder
 from cip_ros.nodes.sim_graph import compose, plant_finished
-from cip_ros.nodes.spin import spin_nodes
 from cip_ros.nodes.state_estimator import StateEstimator
 from cip_ros.nodes.stepper_driver import StepperDriverNode
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.spin import spin_nodes
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -482,7 +482,7 @@ def test_a_signal_stops_cleanly_and_keeps_the_bag(tmp_path: Path) -> None:
 HANGING_EXECUTABLE = textwrap.dedent("""
     import sys, time
     from rclpy.node import Node
-    import cip_ros.nodes.spin as spin
+    import cip_ros.ros.spin as spin
 
     spin.SHUTDOWN_LIMIT_S = 1.0
 

@@ -1,9 +1,13 @@
 """The shape of the package: seams, layering and size, checked so they stay.
 
-- nothing under core/, sim/, device/, bags/, analysis/, graph/ imports rclpy (imported in
-  a fresh interpreter: no module of them may pull it in);
-- those packages never import cip_ros.nodes (the nodes import them, not the other way);
-- a node file adapts messages and timers to core objects: about 250 lines at most;
+- the top level of the package holds packages only;
+- nothing under core/, sim/, device/, graph/, bags/, analysis/, studies/ imports rclpy
+  (imported in a fresh interpreter: no module of them may pull it in), and none of them
+  imports cip_ros.ros, cip_ros.nodes or cip_ros.tools: the layers above import them;
+- ros/ (what adapts rclpy) never imports nodes/ or tools/;
+- nodes/ holds one file per node and the two composed graphs, nothing else;
+- every executable's ``main`` is in tools/ or in its node's file;
+- a node file adapts messages and timers to core objects: at most 300 lines;
 - no function over about 60 lines, unless its docstring says why it is long.
 """
 
@@ -18,17 +22,19 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / 'cip_ros'
-ROS_FREE = ('core', 'sim', 'device', 'bags', 'analysis', 'graph')
+ROS_FREE = ('core', 'sim', 'device', 'graph', 'bags', 'analysis', 'studies')
 MAX_NODE_LINES = 300
-"""About 250: logic that makes a node longer belongs in the ROS-free core."""
+"""Logic that makes a node longer belongs in the ROS-free core."""
+GRAPHS = ('sim_graph.py', 'rig_graph.py', '__init__.py')
 MAX_FUNCTION_LINES = 60
 LONG_REASON = 'Long because'
 """How a function's docstring says why it is longer than MAX_FUNCTION_LINES."""
 
 
 def _modules(package: str) -> list[str]:
-    return sorted(f'cip_ros.{package}.{p.stem}' if p.stem != '__init__' else f'cip_ros.{package}'
-                  for p in (PACKAGE / package).glob('*.py'))
+    names = ('.'.join(('cip_ros', *p.relative_to(PACKAGE).with_suffix('').parts))
+             for p in (PACKAGE / package).rglob('*.py'))
+    return sorted(n.removesuffix('.__init__') for n in names)
 
 
 OFFLINE_TOOLS = ('cip_ros.tools.simulate', 'cip_ros.tools.reference')
@@ -58,11 +64,36 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-def test_the_ros_free_packages_never_import_the_nodes() -> None:
-    offenders = [f'{p.relative_to(ROOT)} imports {name}'
-                 for package in ROS_FREE for p in (PACKAGE / package).glob('*.py')
-                 for name in _imports(p) if name.startswith(('cip_ros.nodes', 'rclpy'))]
-    assert not offenders, offenders
+def _offenders(packages: tuple[str, ...], above: tuple[str, ...]) -> list[str]:
+    return [f'{p.relative_to(ROOT)} imports {name}'
+            for package in packages for p in (PACKAGE / package).rglob('*.py')
+            for name in _imports(p) if name.startswith(above)]
+
+
+def test_the_ros_free_packages_import_nothing_above_them() -> None:
+    assert not _offenders(ROS_FREE, ('cip_ros.ros', 'cip_ros.nodes', 'cip_ros.tools',
+                                     'rclpy')), 'a ROS-free package imports a layer above it'
+
+
+def test_the_ros_adapters_import_no_node_and_no_tool() -> None:
+    assert not _offenders(('ros',), ('cip_ros.nodes', 'cip_ros.tools'))
+
+
+def test_the_top_level_holds_packages_only() -> None:
+    modules = sorted(p.name for p in PACKAGE.glob('*.py') if p.name != '__init__.py')
+    assert modules == [], modules
+
+
+def test_nodes_holds_the_nodes_and_the_composed_graphs_only() -> None:
+    others = [p.name for p in (PACKAGE / 'nodes').glob('*.py')
+              if p.name not in GRAPHS and not _defines_a_node(p)]
+    assert others == [], others
+
+
+def test_every_main_is_in_tools_or_in_its_nodes_file() -> None:
+    from cip_ros.tools.programs import PROGRAMS
+    places = {target.split(':')[0].rsplit('.', 1)[0] for target in PROGRAMS.values()}
+    assert places == {'cip_ros.tools', 'cip_ros.nodes'}, places
 
 
 def _defines_a_node(path: Path) -> bool:

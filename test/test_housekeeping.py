@@ -1,4 +1,4 @@
-"""Housekeeping held for the end of a sample's chain (cip_ros.nodes.housekeeping).
+"""Housekeeping held for the end of a sample's chain (cip_ros.ros.housekeeping).
 
 A fake clock drives it: jobs run at once without a loop, are held while samples flow,
 run one per chain end (the node with the highest place only), oldest first, and never
@@ -7,7 +7,7 @@ later than LONGEST_HOLD_S.
 
 from __future__ import annotations
 
-from cip_ros.nodes.housekeeping import Housekeeping, LONGEST_HOLD_S, LOOP_GONE_S
+from cip_ros.ros.housekeeping import Housekeeping, LONGEST_HOLD_S, LOOP_GONE_S
 
 MS = 1_000_000
 

@@ -46,7 +46,7 @@ class LaunchConfiguration:
 
 @pytest.fixture
 def launching(monkeypatch: pytest.MonkeyPatch) -> Iterator[types.ModuleType]:
-    """cip_ros.launching over stand-in launch packages."""
+    """cip_ros.ros.launching over stand-in launch packages."""
     fakes = {
         'launch': {'LaunchDescription': _kind('LaunchDescription')},
         'launch.actions': {n: _kind(n) for n in ('DeclareLaunchArgument', 'EmitEvent',
@@ -67,9 +67,9 @@ def launching(monkeypatch: pytest.MonkeyPatch) -> Iterator[types.ModuleType]:
         monkeypatch.setitem(sys.modules, name, module)
     import ament_index_python.packages as packages
     monkeypatch.setattr(packages, 'get_package_share_directory', lambda name: str(ROOT))
-    monkeypatch.delitem(sys.modules, 'cip_ros.launching', raising=False)
-    yield importlib.import_module('cip_ros.launching')
-    sys.modules.pop('cip_ros.launching', None)
+    monkeypatch.delitem(sys.modules, 'cip_ros.ros.launching', raising=False)
+    yield importlib.import_module('cip_ros.ros.launching')
+    sys.modules.pop('cip_ros.ros.launching', None)
 
 
 def _resolve(description: Any, **given: str) -> list[Any]:

@@ -21,20 +21,20 @@ from rclpy.parameter import Parameter
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import Config, load_config, PlantEffects
 from cip_ros.core.records import JointPositions, StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import config_dir, Scenario
 from cip_ros.graph.description import GraphArguments
-from cip_ros.nodes.base import CipNode
 from cip_ros.nodes.controller import ControllerNode
-from cip_ros.nodes.housekeeping import HOUSEKEEPING
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
-from cip_ros.nodes.spin import spin_nodes
 from cip_ros.nodes.state_estimator import StateEstimator
 from cip_ros.nodes.stepper_driver import StepperDriverNode
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.housekeeping import HOUSEKEEPING
+from cip_ros.ros.spin import spin_nodes
 
 
 def _run_graph(monkeypatch: pytest.MonkeyPatch, ros_args: list[str],
@@ -279,7 +279,7 @@ def test_a_late_joining_tool_gets_live_data_only() -> None:
     from rclpy.experimental.events_executor import EventsExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    from cip_ros.nodes.qos import LOOP_PUBLISHER_QOS
+    from cip_ros.ros.qos import LOOP_PUBLISHER_QOS
 
     with ros_context(private_domain_id()) as context:
         node = Node('publisher', namespace='/cip', context=context)

@@ -25,7 +25,7 @@ import pytest
 import yaml
 
 from cip_ros.core.config import Config
-from cip_ros.topics import CART_JOINT, NAMESPACE, PENDULUM_JOINT
+from cip_ros.graph.topics import CART_JOINT, NAMESPACE, PENDULUM_JOINT
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_XML = ET.parse(ROOT / 'package.xml').getroot()
@@ -506,7 +506,7 @@ def test_the_loop_nodes_import_no_analysis_package() -> None:
 
 def test_a_missing_dependency_is_one_line_naming_the_package_and_its_key() -> None:
     code = ("import sys\nsys.modules['rosbags'] = None\n"
-            "from cip_ros.programs import program\nsys.exit(program('analyze')())")
+            "from cip_ros.tools.programs import program\nsys.exit(program('analyze')())")
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 1 and 'Traceback' not in out.stderr, out.stderr

@@ -52,17 +52,17 @@ from rclpy.parameter_client import AsyncParameterClient
 from rig_tools import command_line, ProcessRig, start_rigs
 from std_srvs.srv import Trigger
 
-from cip_ros import conversions as conv
 from cip_ros.analysis import analyze_run, load_run
 from cip_ros.core.config import from_flat
+from cip_ros.core.environ import set_for
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import get_scenario
 from cip_ros.device.checks import device_limits
 from cip_ros.device.protocol import DeviceMode, Fault, Status
 from cip_ros.device.trace import TraceRow
-from cip_ros.environ import set_for
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
+from cip_ros.ros import conversions as conv
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')

@@ -39,14 +39,14 @@ from rig_tools import ProcessRig, start_rigs, ThreadRig
 from sensor_msgs.msg import JointState
 import serial  # type: ignore[import-untyped]
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import StepperConfig
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.health import HealthReport
 from cip_ros.core.stepper import StepperDriver
 from cip_ros.device.protocol import DeviceMode, Fault, Status
-from cip_ros.device.virtual_rig import Faults, Reported
+from cip_ros.device.virtual import Faults, Reported
 from cip_ros.nodes.rig_bridge import RigBridge
+from cip_ros.ros import conversions as conv
 
 ROOT = Path(__file__).resolve().parents[1]
 WAIT_S = 10.0

@@ -25,9 +25,8 @@ from cip_ros.core.errors import MessageError
 from cip_ros.core.records import EncoderCounts, PlantState
 from cip_ros.core.sensors import Encoders
 from cip_ros.core.stepper import StepperDriver
+from cip_ros.core.zeroing import CountsWindow
 from cip_ros.device import protocol as p
-from cip_ros.device.bridge import arm_problem, RigSession, Sample
-from cip_ros.device.calibration import CountsWindow
 from cip_ros.device.checks import (
     check_identity,
     CommandCheck,
@@ -37,7 +36,8 @@ from cip_ros.device.checks import (
 )
 from cip_ros.device.errors import CalibrationError, DeviceError
 from cip_ros.device.protocol import DeviceMode, Fault, Status
-from cip_ros.device.virtual_rig import Faults, Reported
+from cip_ros.device.session import arm_problem, RigSession, Sample
+from cip_ros.device.virtual import Faults, Reported
 
 WAIT_S = 10.0
 

@@ -70,23 +70,23 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
-from cip_ros import conversions as conv
-from cip_ros import wire
 from cip_ros.core.config import ALL_SPECS, Config, StepperConfig
+from cip_ros.core.environ import set_for
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.safety import ArmState, stop_time_bound_s
 from cip_ros.core.scenarios import Scenario
-from cip_ros.environ import set_for
+from cip_ros.graph import wire
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.encoder_driver import EncoderDriver
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.qos import LATCHED_QOS, LOOP_PUBLISHER_QOS
 from cip_ros.nodes.sim_graph import compose, plant_finished
-from cip_ros.nodes.spin import spin_nodes
 from cip_ros.nodes.state_estimator import StateEstimator
 from cip_ros.nodes.stepper_driver import StepperDriverNode
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.qos import LATCHED_QOS, LOOP_PUBLISHER_QOS
+from cip_ros.ros.spin import spin_nodes
 
 COMMAND_TIMEOUT_S = ALL_SPECS['safety.command_timeout_s'].default
 STOP_BOUND_S = stop_time_bound_s(COMMAND_TIMEOUT_S, StepperConfig().max_velocity_m_s,
@@ -771,7 +771,7 @@ def _settle_after_kill(probe: FaultProbe, executor: EventsExecutor) -> None:
     """Wait for a standing cart, then for a plant report made after that.
 
     Long enough for the pauses of the rig process seen right after a kill (1 s, then
-    2 s, while these tests ran over shared memory; see cip_ros.nodes.transport), so the
+    2 s, while these tests ran over shared memory; see cip_ros.ros.transport), so the
     stop and the plant's ``paused_ms`` are both in should a loaded machine pause it.
     """
     spin_until(executor, lambda: probe.truth[-1][2] == 0.0, 8.0)
@@ -786,7 +786,7 @@ def test_node_processes_use_no_shared_memory_under_localhost_discovery(
 
     The module runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, for which rmw_fastrtps
     adds Fast DDS's shared memory; the cip_ros processes run that discovery from their
-    loopback UDP profile instead (cip_ros.nodes.transport). The test process is a plain
+    loopback UDP profile instead (cip_ros.ros.transport). The test process is a plain
     LOCALHOST participant, with shared memory: that it got the loop's samples shows the
     two kinds talk.
     """

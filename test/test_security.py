@@ -25,7 +25,7 @@ from cip_ros.graph.security import (
     topic_names,
 )
 from cip_ros.nodes.sim_graph import compose
-from cip_ros.nodes.spin import spin_nodes
+from cip_ros.ros.spin import spin_nodes
 
 NAMESPACE = '/cip'
 
@@ -117,8 +117,8 @@ def test_a_node_cannot_create_an_endpoint_it_does_not_declare(
         monkeypatch: pytest.MonkeyPatch) -> None:
     import rclpy
 
+    from cip_ros.graph.topics import COMMAND, PUSH
     from cip_ros.nodes.state_estimator import StateEstimator
-    from cip_ros.topics import COMMAND, PUSH
     monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
     rclpy.init()
     try:

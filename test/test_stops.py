@@ -30,7 +30,7 @@ import yaml
 
 from cip_ros.analysis import load_run
 from cip_ros.bags.repair import repair_bag
-from cip_ros.nodes.spin import STOP_LIMIT_S
+from cip_ros.ros.spin import STOP_LIMIT_S
 
 BIN = Path(sys.executable).parent
 START_S = 90.0
@@ -165,7 +165,7 @@ def test_a_signal_ends_the_start_up_of_a_large_parameters_file(
     if run.proc.poll() is not None:
         pytest.fail(f'ended before the signal:\n{run.output[-2000:]}')
     elapsed = run.stop_time(signal.SIGINT)
-    # While its modules load, Ctrl-C ends the process by the signal (cip_ros.programs).
+    # While its modules load, Ctrl-C ends the process by the signal (cip_ros.tools.programs).
     assert run.proc.returncode in (0, -signal.SIGINT), run.output[-3000:]
     assert elapsed < STOP_LIMIT_S + STOP_MARGIN_S, elapsed
     _no_traceback(run)

@@ -8,8 +8,8 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from cip_ros.nodes import transport
-from cip_ros.nodes.transport import (
+from cip_ros.ros import transport
+from cip_ros.ros.transport import (
     choose_transport,
     CWD_PROFILE,
     FASTDDS_TRANSPORTS,

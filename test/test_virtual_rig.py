@@ -2,7 +2,7 @@
 
 The tick-level tests drive ``DeviceCore`` directly and check it against closed forms
 of docs/device_protocol.md (ramp lengths, the timeout bound, integrated step rates).
-The pty tests run ``python -m cip_ros.device.virtual_rig`` as a process and talk to
+The pty tests run ``python -m cip_ros.tools.virtual_rig`` as a process and talk to
 it through ``SerialLink`` with a small host written here. Their timing checks use
 the device's own clock (exact) wherever they can; checks on host time have margins of
 a second or more, because the machine is shared and not real-time.
@@ -32,8 +32,8 @@ from cip_ros.device.errors import LinkError
 from cip_ros.device.link import LinkEvent, SerialLink
 from cip_ros.device.protocol import DeviceMode, Fault, NakReason, Status
 from cip_ros.device.sequence import Unwrapper
-from cip_ros.device.virtual_rig import (
-    ByteCorrupter,
+from cip_ros.device.virtual.faults import ByteCorrupter
+from cip_ros.device.virtual.model import (
     DeviceCore,
     MAX_ACCEL_STEPS_S2,
     MAX_COMMAND_TIMEOUT_US,
@@ -429,7 +429,7 @@ def rig_factory() -> Iterator[Callable[..., tuple[subprocess.Popen[str], str]]]:
     procs: list[subprocess.Popen[str]] = []
 
     def start(*args: str) -> tuple[subprocess.Popen[str], str]:
-        proc = subprocess.Popen([sys.executable, '-m', 'cip_ros.device.virtual_rig', *args],
+        proc = subprocess.Popen([sys.executable, '-m', 'cip_ros.tools.virtual_rig', *args],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(proc)
         assert proc.stdout is not None
@@ -780,7 +780,7 @@ def test_other_protocol_version_is_reported(
 
 
 def test_bad_options_exit_2() -> None:
-    out = subprocess.run([sys.executable, '-m', 'cip_ros.device.virtual_rig', '--scenario',
+    out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.virtual_rig', '--scenario',
                           'nonexistent'], capture_output=True, text=True, timeout=STARTUP_S)
     assert out.returncode == 2
     assert "scenario 'nonexistent' is not defined" in out.stderr

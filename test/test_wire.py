@@ -23,12 +23,12 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from cip_ros import conversions as conv
-from cip_ros import wire
 from cip_ros.bags.writer import ros_typestore
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import EncoderCounts, JointPositions, PlantState, StepperCommand
+from cip_ros.graph import wire
+from cip_ros.ros import conversions as conv
 
 RNG = random.Random(20261215)
 

@@ -7,7 +7,7 @@ lengths), so messages of equal byte length are stacked into one ``(n, length)`` 
 matrix, the layout is parsed once from the first row, every row is checked to share its
 structural bytes (string and sequence lengths, the strings themselves), and stamps and
 float64 arrays are read as column views. Rows that differ go through the per-message
-parser :func:`cip_ros.wire.parse_message`, which also describes the CDR layout rules.
+parser :func:`cip_ros.graph.wire.parse_message`, which also describes the CDR layout rules.
 """
 
 from __future__ import annotations
@@ -19,14 +19,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cip_ros.core.errors import MessageError
-from cip_ros.wire import DECODABLE_TYPES, parse_message, ParsedMessage
+from cip_ros.graph.wire import DECODABLE_TYPES, parse_message, ParsedMessage
 
 __all__ = ['DECODABLE_TYPES', 'decode_rows', 'DecodedBlock', 'leading_stamps_ns',
            'stack_messages']
 
 
 def leading_stamps_ns(rows: NDArray[np.uint8]) -> NDArray[np.int64]:
-    """:func:`cip_ros.wire.leading_stamp_ns` of every row of an ``(n, k)`` matrix, ``k >= 12``.
+    """:func:`~cip_ros.graph.wire.leading_stamp_ns` of each row of an ``(n, k)`` matrix, k >= 12.
 
     Raises
     ------

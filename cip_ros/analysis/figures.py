@@ -26,7 +26,7 @@ from cip_ros.analysis.model import RunData
 from cip_ros.analysis.stamp_order import DEFAULT_HOLDBACK_NS, Slice, StampOrderError
 from cip_ros.analysis.streaming import GrowableArray
 from cip_ros.bags.errors import BagError
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     CART_JOINT,
     COMMAND,
     DISTURBANCE,

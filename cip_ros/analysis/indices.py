@@ -55,7 +55,7 @@ from cip_ros.bags.metadata import MetadataValue
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.metrics import Metrics
 from cip_ros.core.paper import paper_row as core_paper_row
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     APPLIED_ACCELERATION,
     CART_JOINT,
     COMMAND,

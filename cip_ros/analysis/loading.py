@@ -51,7 +51,7 @@ from cip_ros.analysis.metadata import (
 )
 from cip_ros.analysis.model import RunData, TopicInfo, TopicSeries
 from cip_ros.bags.errors import BagError
-from cip_ros.topics import ENCODER_COUNTS
+from cip_ros.graph.topics import ENCODER_COUNTS
 
 _LOG = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ from cip_ros.bags.metadata import (
 from cip_ros.core import config
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.stats import percentile
-from cip_ros.topics import ENCODER_COUNTS, NAMESPACE
+from cip_ros.graph.topics import ENCODER_COUNTS, NAMESPACE
 
 _LOG = logging.getLogger(__name__)
 

@@ -21,7 +21,7 @@ from cip_ros.analysis.decoding import Batch, TopicRequest
 from cip_ros.analysis.metadata import TimeBase
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.metadata import MetadataValue
-from cip_ros.topics import Topic
+from cip_ros.graph.topics import Topic
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cip_ros.bags.writer import BagWriter, MetadataValue, ros_typestore
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     APPLIED_ACCELERATION,
     CART_ENCODER,
     CART_JOINT,
@@ -34,7 +34,7 @@ from cip_ros.topics import (
     STEPPER_JOINT,
     TRUE_STATE,
 )
-from cip_ros.wire import ACCEL_STAMPED, JOINT_STATE, parse_message
+from cip_ros.graph.wire import ACCEL_STAMPED, JOINT_STATE, parse_message
 
 WALL_START_NS = 1_700_000_000_000_000_000
 """Default wall-clock start of a synthetic recording (ns since the epoch)."""

@@ -20,7 +20,6 @@ Command line::
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 import logging
@@ -28,7 +27,6 @@ from pathlib import Path
 import shutil
 import sqlite3
 import struct
-import sys
 import tempfile
 from typing import Any
 
@@ -47,7 +45,7 @@ from cip_ros.bags.metadata import (
 from cip_ros.bags.writer import BagWriter, type_hash_of
 from cip_ros.core.config import read_yaml
 from cip_ros.core.errors import ConfigError
-from cip_ros.tools.arguments import check_output_folder
+from cip_ros.core.paths import check_output_folder
 
 _LOG = logging.getLogger(__name__)
 
@@ -448,24 +446,3 @@ def repair_bag(src: str | Path, dst: str | Path | None = None) -> RepairReport:
         message_counts=dict(stats.counts), source_was_complete=not problems,
         discarded_bytes=discarded, first_log_time_ns=stats.first_ns,
         last_log_time_ns=stats.last_ns, metadata=metadata, source_problems=tuple(problems))
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``repair SRC [DST]``: print the messages recovered per topic; exit 2 on an error."""
-    parser = argparse.ArgumentParser(
-        prog='repair',
-        description='Rebuild a complete rosbag2 bag from a killed or failed recording.')
-    parser.add_argument('src', help='bag folder (or .mcap/.db3 file) left by the recorder')
-    parser.add_argument('dst', nargs='?', help='new bag folder (default: SRC_repaired)')
-    args = parser.parse_args(argv)
-    try:
-        report = repair_bag(args.src, args.dst)
-    except BagError as err:
-        print(f'repair: error: {err}', file=sys.stderr)
-        return 2
-    print(report.summary())
-    return 0
-
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -6,15 +6,15 @@ it runs (the parameters themselves are declared with the configuration:
 ``cip_ros.core.config.node_specs``). Everything that needs to know is made from this:
 
 - the nodes create their publishers, subscriptions and services from their declaration
-  (cip_ros.nodes.base); one they do not declare cannot be created;
-- the ROS QoS profiles (cip_ros.nodes.qos) from :data:`QOS`;
+  (cip_ros.ros.base); one they do not declare cannot be created;
+- the ROS QoS profiles (cip_ros.ros.qos) from :data:`QOS`;
 - docs/topics.md and docs/parameters.md (``reference``), the SROS2 policy
   (cip_ros.graph.security);
 - the tests that compose the sim and rig graphs and compare what each node created with
   its declaration, and that every input of a composed graph has its publisher.
 
 Names are relative to the node's namespace (``~/`` to the node's own name) as in
-cip_ros.topics. rclpy's own endpoints (/rosout, /parameter_events, the parameter
+cip_ros.graph.topics. rclpy's own endpoints (/rosout, /parameter_events, the parameter
 services, /clock under use_sim_time) are every node's and are not listed, but /clock,
 which a loop node follows in lock-step, is (``when='lockstep'``).
 """
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from cip_ros.core.config import node_specs, ParameterSpec
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     APPLIED_ACCELERATION,
     ARM,
     ARMED,
@@ -81,7 +81,7 @@ QOS = {
                      'operator input: a short queue, so a flood cannot pile up'),
     'status': QosSpec('reliable', 'volatile', 10, '/diagnostics and /clock as ROS tools use them'),
 }
-"""Every QoS profile of the graph, by name (cip_ros.nodes.qos makes the rclpy profiles)."""
+"""Every QoS profile of the graph, by name (cip_ros.ros.qos makes the rclpy profiles)."""
 
 
 class Pub(NamedTuple):

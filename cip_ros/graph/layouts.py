@@ -14,7 +14,7 @@ import json
 from typing import NamedTuple
 from xml.sax.saxutils import quoteattr
 
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     CART_JOINT,
     COMMAND,
     DIAGNOSTICS,
@@ -142,7 +142,7 @@ JOINT_ORDER = {JOINT_POSITIONS.name: (CART_JOINT, PENDULUM_JOINT),
                STATE_ESTIMATE.name: (CART_JOINT, PENDULUM_JOINT),
                TRUE_STATE.name: (CART_JOINT, PENDULUM_JOINT),
                STEPPER_COMMAND.name: ('cart_stepper',)}
-"""The joint names of each JointState topic, in their order (cip_ros.topics)."""
+"""The joint names of each JointState topic, in their order (cip_ros.graph.topics)."""
 
 
 def foxglove_layout() -> str:

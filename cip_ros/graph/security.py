@@ -13,7 +13,7 @@ from xml.sax.saxutils import escape
 
 from cip_ros.graph.description import DEFAULT_NAMESPACE
 from cip_ros.graph.interfaces import INTERFACES, NodeInterfaces
-from cip_ros.topics import LIFECYCLE_SERVICES, Service, Topic
+from cip_ros.graph.topics import LIFECYCLE_SERVICES, Service, Topic
 
 ROS_PUBLISHED = ('/rosout', '/parameter_events')
 """Topics every rclpy node publishes."""

@@ -21,7 +21,6 @@ from typing import Any, NamedTuple
 from diagnostic_msgs.msg import DiagnosticArray
 from std_srvs.srv import Trigger
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.controllers import (
     IntegralLqr,
@@ -40,11 +39,12 @@ from cip_ros.core.safety import (
     check_stamp_order,
     Watchdog,
 )
-from cip_ros.nodes.base import CipNode
-from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.parameters import COMPUTED_PARAMETERS
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import ARM, ARMED, COMMAND, DIAGNOSTICS, DISARM, STATE_ESTIMATE, SURFACE
+from cip_ros.graph.topics import ARM, ARMED, COMMAND, DIAGNOSTICS, DISARM, STATE_ESTIMATE, SURFACE
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.diagnostics import NodeStatus
+from cip_ros.ros.parameters import COMPUTED_PARAMETERS
+from cip_ros.ros.spin import spin_nodes
 
 Law = IntegralLqr | IntegralSlidingMode
 GAINS = tuple((name, [0.0] * 5) for name in COMPUTED_PARAMETERS)

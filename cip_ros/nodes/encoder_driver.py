@@ -10,7 +10,7 @@ stands at home now: ``encoder.cart_zero_counts`` becomes the current count) and
 ``~/zero_pendulum_hanging`` (the pendulum hangs at rest now: ``encoder.pendulum_upright_counts``
 becomes the current count plus half a revolution). Each sets the parameter, so ``ros2 param
 dump`` saves it, and says what it set; it refuses, with the reason, before the first sample
-or while the joint moves (cip_ros.device.calibration).
+or while the joint moves (cip_ros.core.zeroing).
 
 Samples with non-finite or fractional counts, wrong names or lengths, stamps older than
 the last sample or ahead of the newest known time, or (real time) stamps older than
@@ -27,20 +27,20 @@ from typing import Any
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.records import EncoderCounts
 from cip_ros.core.safety import check_stamp_order
 from cip_ros.core.sensors import Encoders
-from cip_ros.device.calibration import Calibrated, CountsWindow
+from cip_ros.core.zeroing import Calibrated, CountsWindow
 from cip_ros.device.errors import CalibrationError
-from cip_ros.nodes.base import CipNode
-from cip_ros.nodes.diagnostics import input_health, NodeStatus
-from cip_ros.nodes.encoder_sources import open_source
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import JOINT_POSITIONS, ZERO_CART, ZERO_PENDULUM_HANGING
+from cip_ros.graph.topics import JOINT_POSITIONS, ZERO_CART, ZERO_PENDULUM_HANGING
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.diagnostics import input_health, NodeStatus
+from cip_ros.ros.encoder_sources import open_source
+from cip_ros.ros.spin import spin_nodes
 
 
 class EncoderDriver(CipNode):

@@ -30,17 +30,11 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Int64
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.scenarios import get_scenario, Scenario
-from cip_ros.nodes.base import CipNode
-from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.logs import RateLimit
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.sim.session import SimSession
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     CLOCK_TOPIC,
     ENCODER_COUNTS,
     PUSH,
@@ -48,6 +42,12 @@ from cip_ros.topics import (
     STEPPER_COMMAND,
     TRUE_STATE,
 )
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.diagnostics import NodeStatus
+from cip_ros.ros.logs import RateLimit
+from cip_ros.ros.spin import spin_nodes
+from cip_ros.sim.session import SimSession
 
 PUSH_RATE_HZ = 50.0
 """Pushes taken per second at most; more are counted and dropped unread."""

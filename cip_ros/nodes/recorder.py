@@ -39,18 +39,11 @@ from std_msgs.msg import Int64
 from cip_ros.bags import BagFailure, BagWriter, qos_profile_yaml
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.metadata import parse_run_description
-from cip_ros.conversions import stamp_of_cdr
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health
 from cip_ros.graph.interfaces import INTERFACES, publishers_of, QOS
-from cip_ros.nodes.base import CipNode
-from cip_ros.nodes.command_line import PARAMETER_FILES
-from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.logs import callback_done, callback_of
-from cip_ros.nodes.run_description import package_version, RunDescriber
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     CLOCK_TOPIC,
     DIAGNOSTICS,
     ENCODER_COUNTS,
@@ -60,6 +53,13 @@ from cip_ros.topics import (
     Topic,
     TRUE_STATE,
 )
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.command_line import PARAMETER_FILES
+from cip_ros.ros.conversions import stamp_of_cdr
+from cip_ros.ros.diagnostics import NodeStatus
+from cip_ros.ros.logs import callback_done, callback_of
+from cip_ros.ros.run_description import package_version, RunDescriber
+from cip_ros.ros.spin import spin_nodes
 
 GATE_PERIOD_S = 0.005
 NOT_RECORDING = 1 << 62

@@ -2,7 +2,7 @@
 
 It publishes ``encoder/counts`` (raw counts, unwrapped, stamped with the sample's latch
 time on the host's wall clock) for each STATE and sends one COMMAND for each
-``stepper/command``. The session is ROS-free (``cip_ros.device.bridge.RigSession``,
+``stepper/command``. The session is ROS-free (``cip_ros.device.session.RigSession``,
 docs/rig.md); this node maps it to transitions:
 
 - configure: open ``rig.port`` exclusively, IDENTIFY, refuse a device of another
@@ -32,19 +32,19 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.task import Future
 from rclpy.timer import Timer
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.records import EncoderCounts
-from cip_ros.device.bridge import RigSession
 from cip_ros.device.checks import device_limits
 from cip_ros.device.errors import DeviceError
 from cip_ros.device.protocol import Configure
-from cip_ros.nodes.base import CipNode
-from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import ENCODER_COUNTS, JOINT_POSITIONS, STEPPER_COMMAND
+from cip_ros.device.session import RigSession
+from cip_ros.graph.topics import ENCODER_COUNTS, JOINT_POSITIONS, STEPPER_COMMAND
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.diagnostics import NodeStatus
+from cip_ros.ros.spin import spin_nodes
 
 SUCCESS, FAILURE, ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
                            TransitionCallbackReturn.ERROR)

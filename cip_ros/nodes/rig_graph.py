@@ -30,10 +30,10 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from cip_ros.graph.description import GraphArguments
+from cip_ros.graph.topics import STEPPER_COMMAND
 from cip_ros.nodes.rig_bridge import RigBridge
 from cip_ros.nodes.sim_graph import compose, DRAIN_S
-from cip_ros.nodes.spin import spin_nodes, take_flag
-from cip_ros.topics import STEPPER_COMMAND
+from cip_ros.ros.spin import spin_nodes, take_flag
 
 CONNECT_S = 60.0
 """How long the bridge waits for the graph to connect before it gives up (s)."""

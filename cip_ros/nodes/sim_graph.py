@@ -23,7 +23,7 @@ from rclpy.task import Future
 
 from cip_ros.graph.description import describe, GraphArguments, NodeLaunch
 from cip_ros.nodes.plant_sim import PlantSim
-from cip_ros.nodes.spin import spin_nodes, take_flag
+from cip_ros.ros.spin import spin_nodes, take_flag
 
 DRAIN_S = 0.3
 """How long the graph keeps spinning after the last sample, so the last messages reach

@@ -18,17 +18,17 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
 from cip_ros.core.estimation import DifferenceEstimator, KalmanEstimator, make_estimator
 from cip_ros.core.health import Health
 from cip_ros.core.records import JointPositions
 from cip_ros.core.safety import check_not_future, check_stamp_order
-from cip_ros.nodes.base import CipNode
-from cip_ros.nodes.diagnostics import input_health, NodeStatus
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import APPLIED_ACCELERATION, JOINT_POSITIONS, STATE_ESTIMATE
+from cip_ros.graph.topics import APPLIED_ACCELERATION, JOINT_POSITIONS, STATE_ESTIMATE
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.diagnostics import input_health, NodeStatus
+from cip_ros.ros.spin import spin_nodes
 
 Estimator = KalmanEstimator | DifferenceEstimator
 

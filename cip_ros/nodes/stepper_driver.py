@@ -18,7 +18,6 @@ from typing import Any, NamedTuple
 
 from std_msgs.msg import Bool
 
-from cip_ros import conversions as conv
 from cip_ros.core.config import Config
 from cip_ros.core.disturbance import DisturbanceProfile
 from cip_ros.core.errors import ConfigError, MessageError
@@ -33,10 +32,7 @@ from cip_ros.core.safety import (
 )
 from cip_ros.core.scenarios import get_scenario
 from cip_ros.core.stepper import CartDrive, driver_status
-from cip_ros.nodes.base import CipNode
-from cip_ros.nodes.diagnostics import NodeStatus
-from cip_ros.nodes.spin import spin_nodes
-from cip_ros.topics import (
+from cip_ros.graph.topics import (
     APPLIED_ACCELERATION,
     ARMED,
     COMMAND,
@@ -44,6 +40,10 @@ from cip_ros.topics import (
     JOINT_POSITIONS,
     STEPPER_COMMAND,
 )
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.base import CipNode
+from cip_ros.ros.diagnostics import NodeStatus
+from cip_ros.ros.spin import spin_nodes
 
 Messages = tuple[bytes, bytes, bytes]
 """Serialised applied acceleration, disturbance and pulses of one sample."""

@@ -23,7 +23,7 @@ CLOCK_PERIOD_NS = 5_000_000
 """Lock-step: /clock is published when this much simulated time has passed since the last
 one (and with every resent sample), as a simulator publishes its clock at a rate of its
 own. A node's clock then lags the newest sample by less than this, which its check of
-future stamps allows for (cip_ros.nodes.base). Each /clock costs every node that follows
+future stamps allows for (cip_ros.ros.base). Each /clock costs every node that follows
 it a delivery; at every sample they made half the lock-step loop's cost."""
 
 RECORDER_LEAD_NS = 500_000_000
@@ -34,10 +34,12 @@ recorder in another process must not fall behind or it loses messages."""
 RECORDER_DRAIN_NS = 5_000_000_000
 """Lock-step, at the end: how long to wait for the recorder to report the last sample."""
 
-RECORDER_STALL_NS = 2_000_000_000
+RECORDER_STALL_NS = 10_000_000_000
 """Lock-step: how long a held sample waits (steady clock) for the recorder's next report
-before the run goes on without the recorder: one that cannot write, or is blocked in its
-storage, never holds up the loop. A recorder that keeps up reports every 100 samples."""
+before the run goes on without the recorder: one that is stopped, or blocked in its
+storage, never holds up the loop for longer. One that cannot write says so at once. A
+recorder that keeps up reports every 100 samples; one in a process of its own on a
+loaded machine may take seconds, and is waited for."""
 
 HOLD_PERIOD_NS = 100_000_000
 """Held: one encoder sample of the held pendulum this often (ns). Each one a connected

@@ -24,11 +24,11 @@ import time
 from typing import Any
 
 from cip_ros.core.config import ALL_SPECS, Config, from_flat, to_flat
+from cip_ros.core.environ import set_for
 from cip_ros.core.errors import CipError, ConfigError
 from cip_ros.core.records import PlantState
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import Scenario
-from cip_ros.environ import set_for
 
 INITIAL_NAMES = ('initial.x_m', 'initial.x_dot_m_s', 'initial.theta_rad',
                  'initial.theta_dot_rad_s')

@@ -26,7 +26,8 @@ from cip_ros.analysis import (
 )
 from cip_ros.analysis.indices import STATE_TOPICS
 from cip_ros.core.errors import CipError
-from cip_ros.tools.arguments import check_output_file, check_output_folder, finite
+from cip_ros.core.paths import check_output_file, check_output_folder
+from cip_ros.tools.arguments import finite
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -30,6 +30,7 @@ from typing import Any
 
 from cip_ros.core.config import Config, to_flat
 from cip_ros.core.errors import CipError, ConfigError
+from cip_ros.core.paths import check_output_folder, make_output_folder
 from cip_ros.core.scenarios import config_dir, load_scenarios
 from cip_ros.studies.calibration import (
     calibrate,
@@ -43,9 +44,7 @@ from cip_ros.studies.calibration import (
 )
 from cip_ros.studies.engine import Engine, ProgressLine
 from cip_ros.tools.arguments import (
-    check_output_folder,
     duration,
-    make_output_folder,
     period,
     seed,
     workers,

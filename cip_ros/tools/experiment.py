@@ -42,20 +42,20 @@ from cip_ros.analysis.tables import format_number
 from cip_ros.core.config import Config, load_config, read_yaml
 from cip_ros.core.errors import CipError, ConfigError
 from cip_ros.core.paper import paper_row
+from cip_ros.core.paths import check_output_folder
 from cip_ros.core.runner import run_closed_loop, with_controller
 from cip_ros.core.scenarios import config_dir, get_scenario
 from cip_ros.graph.description import GraphArguments
+from cip_ros.graph.topics import JOINT_POSITIONS
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
-from cip_ros.nodes.spin import spin_nodes
+from cip_ros.ros.spin import spin_nodes
 from cip_ros.tools.arguments import (
-    check_output_folder,
     duration,
     MAX_GRAPH_DURATION_S,
     period,
     workers,
 )
-from cip_ros.topics import JOINT_POSITIONS
 
 RIG_LIKE_FILE = config_dir() / 'rig_like.yaml'
 """The plant effects calibrate fitted to the paper's tables (docs/rig_like.md)."""

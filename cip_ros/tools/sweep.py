@@ -33,6 +33,7 @@ from typing import Any
 
 from cip_ros.core.config import Config, load_config
 from cip_ros.core.errors import CipError, ConfigError
+from cip_ros.core.paths import make_output_folder
 from cip_ros.core.runner import SENSOR_MODES
 from cip_ros.core.scenarios import config_dir, load_scenarios
 from cip_ros.studies.engine import check_spec, Engine, ProgressLine, Row, rows_table, RunSpec
@@ -40,7 +41,6 @@ from cip_ros.studies.figures import sweep_figures
 from cip_ros.studies.grid import expand, parse_axis, parse_sampled
 from cip_ros.tools.arguments import (
     duration,
-    make_output_folder,
     MAX_OFFLINE_DURATION_S,
     period,
     seed,

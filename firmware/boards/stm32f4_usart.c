@@ -30,6 +30,14 @@ int usart_rx_pending(const usart_port_t *p)
 
 size_t usart_write(usart_port_t *p, const uint8_t *buf, size_t n)
 {
+#ifdef USART_TX_SYNC
+    /* QEMU's model sends each byte as DR is written and keeps TXE set; every SR read
+     * there also wakes QEMU's I/O thread (qemu_chr_fe_accept_input), which then
+     * contends with the CPU thread for QEMU's global lock, byte by byte. */
+    for (size_t i = 0; i < n; i++)
+        p->regs->DR = buf[i];
+    return n;
+#else
     size_t i = 0;
     /* With the ring empty and TXEIE off the interrupt does not touch the transmitter, so
      * the data register is written without masking interrupts (on QEMU's model these
@@ -46,12 +54,16 @@ size_t usart_write(usart_port_t *p, const uint8_t *buf, size_t n)
     p->regs->CR1 |= USART_CR1_TXEIE;
     irq_restore(key);
     return i;
+#endif
 }
 
 void usart_isr(usart_port_t *p)
 {
     uint32_t sr = p->regs->SR;
-    if (sr & (USART_SR_RXNE | USART_SR_ORE)) {
+    /* Every byte that is there: a byte may follow at once as DR is read (QEMU's mux
+     * chardev hands over the next one inside the read, with no new edge of the
+     * interrupt line). */
+    while (sr & (USART_SR_RXNE | USART_SR_ORE)) {
         /* Reading SR then DR clears RXNE and ORE (RM0390 25.6.1). */
         uint8_t byte = (uint8_t)p->regs->DR;
         if (sr & USART_SR_ORE)
@@ -60,6 +72,7 @@ void usart_isr(usart_port_t *p)
             p->rx[p->rx_head++ & (USART_RX_RING - 1u)] = byte;
         else
             p->rx_lost++;
+        sr = p->regs->SR;
     }
     if ((p->regs->CR1 & USART_CR1_TXEIE) && (sr & USART_SR_TXE)) {
         if (p->tx_tail != p->tx_head)

@@ -35,10 +35,10 @@ from graph_tools import LOCAL_DISCOVERY, note_retry, private_domain_id, ros_env
 import pytest
 from rig_tools import command_line
 
+from cip_ros.core.environ import set_for
 from cip_ros.device import protocol as p
 from cip_ros.device.link import LinkEvent, SerialLink
 from cip_ros.device.protocol import DeviceMode, Fault, Status
-from cip_ros.environ import set_for
 
 ROOT = Path(__file__).resolve().parents[2]
 FIRMWARE = ROOT / 'firmware'

@@ -18,11 +18,11 @@ from typing import Protocol
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from cip_ros import conversions as conv
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import EncoderCounts
-from cip_ros.nodes.qos import LOOP_SUBSCRIBER_QOS
-from cip_ros.topics import ENCODER_COUNTS
+from cip_ros.graph.topics import ENCODER_COUNTS
+from cip_ros.ros import conversions as conv
+from cip_ros.ros.qos import LOOP_SUBSCRIBER_QOS
 
 CountsCallback = Callable[[int, EncoderCounts], None]
 RejectCallback = Callable[[MessageError], None]

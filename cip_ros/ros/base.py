@@ -41,15 +41,15 @@ from cip_ros.core.errors import ConfigError
 from cip_ros.core.health import Health
 from cip_ros.core.safety import check_not_future, check_sample_age, SinglePublisher
 from cip_ros.graph.interfaces import INTERFACES
-from cip_ros.nodes.clocks import resettable_timer_clock
-from cip_ros.nodes.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
-from cip_ros.nodes.housekeeping import held_job, HOUSEKEEPING
-from cip_ros.nodes.logs import callback_done, callback_of, route_core_logging, ThrottledLog
-from cip_ros.nodes.parameters import NodeParameters
-from cip_ros.nodes.qos import PROFILES
+from cip_ros.graph.topics import DIAGNOSTICS, Topic
+from cip_ros.graph.topics import Service as GraphService
+from cip_ros.ros.clocks import resettable_timer_clock
+from cip_ros.ros.diagnostics import LoopMonitor, NodeDiagnostics, NodeStatus
+from cip_ros.ros.housekeeping import held_job, HOUSEKEEPING
+from cip_ros.ros.logs import callback_done, callback_of, route_core_logging, ThrottledLog
+from cip_ros.ros.parameters import NodeParameters
+from cip_ros.ros.qos import PROFILES
 from cip_ros.sim.pacing import CLOCK_PERIOD_NS
-from cip_ros.topics import DIAGNOSTICS, Topic
-from cip_ros.topics import Service as GraphService
 
 Prepared = TypeVar('Prepared')
 PUBLISHER_CHECK_PERIOD_S = 0.1
@@ -110,7 +110,7 @@ class CipNode(Node):
     """A loop node follows /clock in lock-step; the plant, which publishes it, does not."""
     CHAIN_PLACE: ClassVar[int] = 0
     """Place in a sample's chain (1 = encoder_driver ... 5 = the node taking the stepper
-    command; 0 = not in it), for housekeeping (cip_ros.nodes.housekeeping)."""
+    command; 0 = not in it), for housekeeping (cip_ros.ros.housekeeping)."""
 
     def __init__(self, **kwargs: Any) -> None:
         namespace = kwargs.pop('namespace', None) or ''
@@ -120,7 +120,7 @@ class CipNode(Node):
         self.log = ThrottledLog(self)
         self.timer_clock = Clock(clock_type=ClockType.STEADY_TIME)
         """This node's steady clock for timers that are never reset (one per node keeps
-        the timers of each clock few; see cip_ros.nodes.clocks)."""
+        the timers of each clock few; see cip_ros.ros.clocks)."""
         self.fault: str | None = None
         self.faults = 0
         self.realtime = True
@@ -233,7 +233,7 @@ class CipNode(Node):
 
         ``resettable``: the node resets this timer, so it gets a clock of its own.
         ``held``: periodic housekeeping, held while samples flow until a sample's chain
-        has ended (cip_ros.nodes.housekeeping).
+        has ended (cip_ros.ros.housekeeping).
         """
         name = getattr(callback, '__name__', 'timer')
 
@@ -353,7 +353,7 @@ class CipNode(Node):
         """Count the output for the sample stamped ``stamp_ns``; at the chain's end, more.
 
         At the end of this process's chain (the node with the highest ``CHAIN_PLACE``)
-        one held housekeeping job runs (cip_ros.nodes.housekeeping).
+        one held housekeeping job runs (cip_ros.ros.housekeeping).
         """
         self.monitor.output(stamp_ns)
         HOUSEKEEPING.chain_done(self.CHAIN_PLACE)

@@ -27,9 +27,9 @@ PROGRAMS = {
     'analyze': 'cip_ros.tools.analyze:main',
     'sweep': 'cip_ros.tools.sweep:main',
     'calibrate': 'cip_ros.tools.calibrate:main',
-    'repair': 'cip_ros.bags.repair:main',
+    'repair': 'cip_ros.tools.repair:main',
     'reference': 'cip_ros.tools.reference:main',
-    'virtual_rig': 'cip_ros.device.virtual_rig:main',
+    'virtual_rig': 'cip_ros.tools.virtual_rig:main',
     'rig_bridge': 'cip_ros.nodes.rig_bridge:main',
     'rig_graph': 'cip_ros.nodes.rig_graph:main',
 }
@@ -76,7 +76,7 @@ def program(name: str) -> Callable[[], Any]:
 
 
 def __getattr__(name: str) -> Callable[[], Any]:
-    """``from cip_ros.programs import sim_graph`` (what a console script does)."""
+    """``from cip_ros.tools.programs import sim_graph`` (what a console script does)."""
     if name not in PROGRAMS:
         raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
     return program(name)

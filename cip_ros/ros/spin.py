@@ -1,7 +1,7 @@
 """Starting, spinning and stopping the nodes of one process.
 
 ``spin_nodes`` is every executable's main loop: it checks the parameter files named on
-the command line and gives the nodes their namespace (cip_ros.nodes.command_line), spins
+the command line and gives the nodes their namespace (cip_ros.ros.command_line), spins
 them on one EventsExecutor, and stops them on SIGINT or SIGTERM in every phase:
 
 - while it starts (files read, rcl initialised, nodes made), a signal ends the start-up
@@ -37,15 +37,15 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from cip_ros.core.errors import CipError, ConfigError
-from cip_ros.nodes.command_line import (
+from cip_ros.ros.command_line import (
     CheckedParameterFiles,
     DEFAULT_NAMESPACE,
     ros_arguments,
     take_flag,
     with_default_namespace,
 )
-from cip_ros.nodes.logs import log_at
-from cip_ros.nodes.transport import transport_chosen
+from cip_ros.ros.logs import log_at
+from cip_ros.ros.transport import transport_chosen
 
 SPIN_WAIT_S = 0.1
 """Longest single wait of the executor before the loop looks for a stop request (s).
@@ -149,7 +149,7 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
     limit, or the file and its problem, is printed in one line); 2: ``until`` completed
     with False (the run failed). ``fresh_process``: an executable's own first ROS
     context, so that the Fast DDS transport can be chosen in full
-    (cip_ros.nodes.transport).
+    (cip_ros.ros.transport).
     """
     argv = with_default_namespace(list(sys.argv if args is None else args), namespace)
     stop = StopRequest(own_process=fresh_process)

@@ -31,7 +31,7 @@ import contextlib
 import logging
 from pathlib import Path
 
-from cip_ros.environ import restored
+from cip_ros.core.environ import restored
 
 FASTDDS_TRANSPORTS = 'UDPv4'
 """``FASTDDS_BUILTIN_TRANSPORTS`` of a cip_ros process unless the environment sets it."""

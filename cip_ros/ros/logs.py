@@ -109,7 +109,7 @@ def log_at(logger: RcutilsLogger, level: int, message: str) -> None:
 def route_core_logging(node: Node) -> None:
     """Send the ROS-free packages' ``logging`` records to the nodes' rclpy loggers.
 
-    A record goes to the node whose guarded callback made it (cip_ros.nodes.base), so a
+    A record goes to the node whose guarded callback made it (cip_ros.ros.base), so a
     bag's failure is logged under the recorder even in a composed graph; records made
     outside any callback (start-up, another thread) go to the process's first node.
     """

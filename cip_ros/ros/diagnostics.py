@@ -33,7 +33,7 @@ from rclpy.publisher import Publisher
 
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.stats import percentile
-from cip_ros.wire import diagnostic_array_cdr
+from cip_ros.graph.wire import diagnostic_array_cdr
 
 LATENCY_BUFFER = 2048
 """Latencies a window holds before its buffer grows (a 1 s window at 1 kHz is 1000)."""

@@ -18,7 +18,7 @@ import tempfile
 from cip_ros.core.config import NODES, suggestion
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.parameter_files import check_parameter_file
-from cip_ros.nodes.parameters import is_cip_parameter, UNKNOWN_PARAMETERS
+from cip_ros.ros.parameters import is_cip_parameter, UNKNOWN_PARAMETERS
 
 DEFAULT_NAMESPACE = '/cip'
 PARAMETER_FILES: list[tuple[str, str]] = []

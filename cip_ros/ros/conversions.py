@@ -2,7 +2,7 @@
 
 No other module builds or reads loop messages field by field. The nodes move loop
 messages as CDR bytes (raw subscriptions, ``publish(bytes)``): the ``*In`` readers and
-``*Out`` writers wrap ``cip_ros.wire``, which reads and patches the bytes at the
+``*Out`` writers wrap ``cip_ros.graph.wire``, which reads and patches the bytes at the
 offsets of each topic's fixed layout, several times cheaper than rclpy's message
 objects at 1 kHz on every hop. Readers validate what they receive (joint names, array
 lengths, finite values, whole counts) and raise MessageError with the reason, so a
@@ -28,7 +28,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
-from cip_ros import wire
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.records import (
@@ -38,7 +37,8 @@ from cip_ros.core.records import (
     PlantState,
     StepperCommand,
 )
-from cip_ros.topics import (
+from cip_ros.graph import wire
+from cip_ros.graph.topics import (
     CART_ENCODER,
     CART_JOINT,
     PENDULUM_ENCODER,

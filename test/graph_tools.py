@@ -8,10 +8,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 import contextlib
+import fcntl
 import os
 from pathlib import Path
 import subprocess
 import sys
+import tempfile
 import time
 from typing import Any
 
@@ -34,7 +36,7 @@ from cip_ros.ros.conversions import AccelIn, msg_to_health, ns_to_stamp, StateIn
 from cip_ros.ros.qos import RECORDER_QOS
 
 ROOT = Path(__file__).resolve().parents[1]
-_next_domain = [10 + os.getpid() % 50]
+_next_domain = [os.getpid() % 90]
 
 
 RETRIES: dict[str, list[str]] = {}
@@ -59,24 +61,56 @@ def ros_context(domain_id: int) -> Iterator[Context]:
         rclpy.try_shutdown(context=context)
 
 
+_DOMAIN_LOCKS = Path(tempfile.gettempdir()) / 'cip_ros_domains'
+_held: dict[int, Any] = {}
+"""The domains this process holds, with their open lock files (released when it ends)."""
+
+
+def reserve_domain(first: int, count: int, start: int) -> int:
+    """A ROS_DOMAIN_ID in ``first`` .. ``first + count - 1`` that no other process holds.
+
+    Each domain is held with an advisory lock on a file of its own for the life of this
+    process, so test runs (or other suites using this helper) on one machine never share
+    a domain: a lock-step graph on a shared domain takes the other's samples, and the
+    loop nodes stop, two publishers on each of their inputs. A domain not yet used by this
+    process comes first; when none is left, this process's own are used again in turn.
+    """
+    _DOMAIN_LOCKS.mkdir(exist_ok=True)
+    candidates = [first + (start + i) % count for i in range(count)]
+    for domain in candidates:
+        if domain in _held:
+            continue
+        handle = (_DOMAIN_LOCKS / f'{domain}.lock').open('a')
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        _held[domain] = handle
+        return domain
+    mine = [d for d in candidates if d in _held]
+    if mine:
+        return mine[0]
+    raise RuntimeError(f'every ROS_DOMAIN_ID in {first}..{first + count - 1} is held by '
+                       f'another process (locks in {_DOMAIN_LOCKS})')
+
+
 def fresh_domain_id() -> int:
-    """A ROS_DOMAIN_ID no other test of this session uses."""
+    """A ROS_DOMAIN_ID in 10-99 that no other test of this run or another run uses."""
     _next_domain[0] += 1
-    return 10 + (_next_domain[0] - 10) % 90
+    return reserve_domain(10, 90, _next_domain[0])
 
 
-_next_private = [100 + (os.getpid() * 7) % 120]
+_next_private = [(os.getpid() * 7) % 130]
 
 
 def private_domain_id() -> int:
-    """A ROS_DOMAIN_ID in 100-229, away from ``fresh_domain_id``'s 10-99.
+    """A ROS_DOMAIN_ID in 100-229, away from ``fresh_domain_id``'s 10-99, held as that is.
 
-    Graph tests of other suites may run at the same time on the same network and pick
-    from 10-99; a lock-step graph on a shared domain would take their samples (the
-    same simulated stamps) for its own.
+    Graph tests of other suites may run at the same time on the same network.
     """
     _next_private[0] += 1
-    return 100 + (_next_private[0] - 100) % 130
+    return reserve_domain(100, 130, _next_private[0])
 
 
 LOCAL_DISCOVERY = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}

@@ -36,7 +36,6 @@ from cip_ros.core.safety import (
     ArmingLimits,
     ArmingSupervisor,
     ArmState,
-    check_stamp_order,
     Watchdog,
 )
 from cip_ros.graph.topics import ARM, ARMED, COMMAND, DIAGNOSTICS, DISARM, STATE_ESTIMATE, SURFACE
@@ -44,6 +43,7 @@ from cip_ros.ros import conversions as conv
 from cip_ros.ros.base import CipNode
 from cip_ros.ros.diagnostics import NodeStatus
 from cip_ros.ros.parameters import COMPUTED_PARAMETERS
+from cip_ros.ros.replies import SampleReplies
 from cip_ros.ros.spin import spin_nodes
 
 Law = IntegralLqr | IntegralSlidingMode
@@ -80,9 +80,7 @@ class ControllerNode(CipNode):
         self.dropped_samples = 0
         self._arm_on_start = config.safety.arm_on_start
         self._state_watchdog = Watchdog(config.safety.state_timeout_s)
-        self._last_state_stamp_ns = -1
-        self._last_command_stamp_ns = -1
-        self._last_msg: bytes | None = None
+        self.replies = SampleReplies(self._send, self.sample_done)
         self._state_in = conv.StateIn()
         self._command_out = conv.AccelOut()
         self.set_input_limits(config)
@@ -147,20 +145,17 @@ class ControllerNode(CipNode):
     def _on_state(self, data: bytes) -> None:
         try:
             stamp_ns, state = self._state_in.read(data)
-            check_stamp_order(stamp_ns, self._last_state_stamp_ns)
+            self.replies.check(stamp_ns)
             self.check_input_time(stamp_ns)
         except MessageError as err:
             self.log.reject('state estimate', err)
             return
         supervisor = self.supervisor
-        if stamp_ns == self._last_command_stamp_ns:
-            if supervisor.armed and self._last_msg is not None:
-                self.pub.publish(self._last_msg)  # a resent sample: repeat, do not re-integrate
+        if self.replies.repeat(stamp_ns, send=supervisor.armed):
             return
         if self.realtime:
             self._state_watchdog.feed(time.monotonic_ns())
         self._last_state = state
-        self._last_state_stamp_ns = stamp_ns
         if not supervisor.armed:
             if self._arm_on_start:
                 self._arm_on_first_state(state)
@@ -178,12 +173,12 @@ class ControllerNode(CipNode):
             self._tripped()
             return
         self._last_command = u
-        self._last_command_stamp_ns = stamp_ns
-        self._last_msg = self._command_out.write(u, stamp_ns)
-        self.pub.publish(self._last_msg)
         if self.surface_pub.get_subscription_count():
             self.surface_pub.publish(self._surface_out.write(out, stamp_ns))
-        self.sample_done(stamp_ns)
+        self.replies.answer(stamp_ns, self._command_out.write(u, stamp_ns))
+
+    def _send(self, messages: tuple[bytes, ...]) -> None:
+        self.pub.publish(messages[0])
 
     # Arming --------------------------------------------------------------------------
     def _arm_on_first_state(self, state: PlantState) -> None:
@@ -255,7 +250,7 @@ class ControllerNode(CipNode):
             self.law = make_controller(config.controller.controller_type, config.model,
                                        config.controller, config.dt_s)
             self.params.prepared = self.params.prepared._replace(law=self.law)
-            self._last_command_stamp_ns = -1
+            self.replies.forget()
             self.get_logger().info('armed on request')
             self._arm_state_changed()
         elif not ok:

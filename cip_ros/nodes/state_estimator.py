@@ -28,6 +28,7 @@ from cip_ros.graph.topics import APPLIED_ACCELERATION, JOINT_POSITIONS, STATE_ES
 from cip_ros.ros import conversions as conv
 from cip_ros.ros.base import CipNode
 from cip_ros.ros.diagnostics import input_health, NodeStatus
+from cip_ros.ros.replies import SampleReplies
 from cip_ros.ros.spin import spin_nodes
 
 Estimator = KalmanEstimator | DifferenceEstimator
@@ -53,8 +54,7 @@ class StateEstimator(CipNode):
         self.estimator: Estimator | None = None
         self.params = self.declare_config(self._prepare, self._apply)
         self.dropped_samples = 0
-        self._last_stamp_ns = -1
-        self._last_msg: bytes | None = None
+        self.replies = SampleReplies(self._send, self.sample_done)
         self._positions_in = conv.PositionsIn()
         self._applied_in = conv.AccelIn('applied acceleration')
         self._state_out = conv.StateOut()
@@ -96,13 +96,13 @@ class StateEstimator(CipNode):
             stamp_ns, value = self._applied_in.read(data)
             check_stamp_order(stamp_ns, self._applied[0])
             # The applied acceleration answers a position sample this node has seen.
-            check_not_future(stamp_ns, self._last_stamp_ns, self._max_future_ns)
+            check_not_future(stamp_ns, self.replies.answered_ns, self._max_future_ns)
         except MessageError as err:
             self.log.reject('applied acceleration', err)
             return
         self._applied = (stamp_ns, value)
         pending = self._pending
-        if pending is not None and stamp_ns == self._last_stamp_ns:
+        if pending is not None and stamp_ns == self.replies.answered_ns:
             self._pending = None
             self._estimate(*pending)
 
@@ -111,16 +111,15 @@ class StateEstimator(CipNode):
             return
         try:
             stamp_ns, positions = self._positions_in.read(data)
-            check_stamp_order(stamp_ns, self._last_stamp_ns)
+            self.replies.check(stamp_ns)
             self.check_input_time(stamp_ns)
         except MessageError as err:
             self.log.reject('joint positions', err)
             return
-        if stamp_ns == self._last_stamp_ns and self._last_msg is not None:
-            self.pub.publish(self._last_msg)  # a resent sample: repeat, do not re-filter
+        answered = self.replies.answered_ns
+        if self.replies.repeat(stamp_ns):
             return
-        first = self._last_stamp_ns < 0
-        if not first and self.waits_for_input and self._applied[0] != self._last_stamp_ns:
+        if answered >= 0 and self.waits_for_input and self._applied[0] != answered:
             if self._pending is not None:
                 self.dropped_samples += 1  # superseded before its input came
             self._pending = (stamp_ns, positions)
@@ -128,13 +127,13 @@ class StateEstimator(CipNode):
         self._estimate(stamp_ns, positions)
 
     def _estimate(self, stamp_ns: int, positions: JointPositions) -> None:
-        first = self._last_stamp_ns < 0
+        first = self.replies.answered_ns < 0
         assert self.estimator is not None
         state = self.estimator.update(positions, 0.0 if first else self._applied[1])
-        self._last_stamp_ns = stamp_ns
-        self._last_msg = self._state_out.write(state, stamp_ns)
-        self.pub.publish(self._last_msg)
-        self.sample_done(stamp_ns)
+        self.replies.answer(stamp_ns, self._state_out.write(state, stamp_ns))
+
+    def _send(self, messages: tuple[bytes, ...]) -> None:
+        self.pub.publish(messages[0])
 
     def enter_safe_state(self, reason: str) -> None:
         """A fault: publish no estimate (the controller starves and trips)."""
@@ -146,7 +145,7 @@ class StateEstimator(CipNode):
         config = self.params.config
         stopped = input_health(self.monitor, config.safety.max_input_age_s,
                                config.diagnostics_period_s, 'position sample')
-        if self._last_stamp_ns < 0:
+        if self.replies.answered_ns < 0:
             level, message = Health.OK, 'waiting for the first sample'
         elif stopped is not None:
             level, message = stopped[0], stopped[1]

@@ -24,7 +24,6 @@ from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.records import StepperCommand
 from cip_ros.core.safety import (
     check_sample_age,
-    check_stamp_order,
     CommandGate,
     CommandWatchdog,
     RailGuard,
@@ -43,6 +42,7 @@ from cip_ros.graph.topics import (
 from cip_ros.ros import conversions as conv
 from cip_ros.ros.base import CipNode
 from cip_ros.ros.diagnostics import NodeStatus
+from cip_ros.ros.replies import SampleReplies
 from cip_ros.ros.spin import spin_nodes
 
 Messages = tuple[bytes, bytes, bytes]
@@ -85,8 +85,7 @@ class StepperDriverNode(CipNode):
         self._first_stamp_ns: int | None = None
         self._samples_seen = 0
         self._rereference_m = 0.0
-        self._last_stamp_ns = -1
-        self._last_msgs: Messages | None = None
+        self.replies = SampleReplies(self._publish, self.sample_done)
         self._command_in = conv.AccelIn('command')
         self._positions_in = conv.PositionsIn()
         self._accel_out = conv.AccelOut()
@@ -166,15 +165,14 @@ class StepperDriverNode(CipNode):
     def _on_command(self, data: bytes) -> None:
         try:
             stamp_ns, accel = self._command_in.read(data)
-            check_stamp_order(stamp_ns, self._last_stamp_ns)
+            self.replies.check(stamp_ns)
             if self.realtime:
                 check_sample_age(stamp_ns, time.time_ns(), self._max_age_ns)
             self.gate.check(stamp_ns)
         except MessageError as err:
             self.log.reject('command', err)
             return
-        if stamp_ns == self._last_stamp_ns and self._last_msgs is not None:
-            self._publish(self._last_msgs)  # a resent sample: repeat, do not re-integrate
+        if self.replies.repeat(stamp_ns):
             return
         if self.realtime and self.watchdog.fed(time.monotonic_ns()):
             self._ramp_timer.cancel()
@@ -198,10 +196,7 @@ class StepperDriverNode(CipNode):
                 f'stepper limit reached: commanded {accel + d:.3f} m/s^2, applied '
                 f'{out.applied_acceleration_m_s2:.3f} m/s^2, speed '
                 f'{self.driver.velocity_m_s:.3f} m/s'))
-        self._last_stamp_ns = stamp_ns
-        self._last_msgs = self._outputs(out, d, stamp_ns)
-        self._publish(self._last_msgs)
-        self.sample_done(stamp_ns)
+        self.replies.answer(stamp_ns, *self._outputs(out, d, stamp_ns))
 
     def _outputs(self, out: StepperCommand, disturbance_m_s2: float, stamp_ns: int
                  ) -> Messages:
@@ -209,7 +204,7 @@ class StepperDriverNode(CipNode):
                 self._accel_out.write(disturbance_m_s2, stamp_ns),
                 self._pulses_out.write(out, stamp_ns))
 
-    def _publish(self, msgs: Messages) -> None:
+    def _publish(self, msgs: tuple[bytes, ...]) -> None:
         # The pulse command goes first: it is what the plant or the device waits for, and
         # in one process the executor runs callbacks in the order their messages came.
         # The estimator needs the applied acceleration only at the next sample, which
@@ -270,7 +265,7 @@ class StepperDriverNode(CipNode):
     def health(self) -> NodeStatus:
         """Following, ramping or stopped; ERROR while refusing commands."""
         return driver_status(self.gate, self.drive, self.watchdog if self.realtime else None,
-                             time.monotonic_ns(), self._last_stamp_ns >= 0)
+                             time.monotonic_ns(), self.replies.answered_ns >= 0)
 
 def _profile(config: Config) -> DisturbanceProfile:
     return get_scenario(config.scenario, config.scenario_file or None).disturbance

@@ -3,6 +3,6 @@
 The node base, parameters, spin, diagnostics, QoS, clocks, transport, housekeeping, the
 conversions between messages and core records, launching.
 
-The ROS-free packages never import it (test/test_house.py checks); the nodes of
+The ROS-free packages never import it (test/house/test_house.py checks); the nodes of
 ``cip_ros.nodes`` are built from it.
 """

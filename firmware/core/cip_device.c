@@ -304,6 +304,7 @@ void cip_device_tick(cip_device_t *d, const cip_inputs_t *in, cip_txbuf_t *tx,
             uint32_t latest = cand.rx_us + d->config.command_timeout_us;
             d->command_seq = cand.seq;
             d->command_rx_us = cand.rx_us;
+            d->command_state_seq = cand.cmd.state_seq;
             d->reference_seq = cand.seq;
             d->target = cand.cmd.rate_millisteps_s;
             d->deadline_us =

@@ -72,6 +72,7 @@ typedef struct {
     cip_stepgen_t gen;
     uint32_t command_seq;
     uint32_t command_rx_us;
+    uint32_t command_state_seq; /* its state_seq: a port's diagnostics can time 7.6 */
     uint32_t reference_seq; /* a COMMAND must be newer than this */
     uint32_t deadline_us;
     uint16_t rx_errors;

@@ -203,10 +203,20 @@ typedef struct {
     uint32_t ticks, armed, applied, late_before;
     uint32_t theta_max_urad, x_max_um;
     uint32_t work_max_ns, work_sum_ns;
+    uint32_t gap_max, latency_max_us, latency_sum_us;
     uint32_t last_command_seq;
 } window_t;
 
 static window_t win;
+static uint32_t since_command; /* ticks ARMED since the last applied COMMAND */
+
+/* t_us of the last STATEs by their seq, to time a COMMAND from the STATE it answers
+ * (its state_seq) to its arrival (spec 7.6); a COMMAND outlives its timeout long
+ * before its STATE leaves the ring. */
+#define STATE_RING 256u
+static struct {
+    uint32_t seq, t_us;
+} states[STATE_RING];
 static char line_in[16];
 static size_t line_len;
 
@@ -254,23 +264,40 @@ static uint32_t abs_micro(double v)
 
 /* After each tick: the figures of the window, and its line every MONITOR_EVERY ticks:
  *   tick t_us mode faults ticks armed applied late theta_urad theta_max_urad x_um
- *   x_max_um work_max_ns work_sum_ns rx_lost
+ *   x_max_um work_max_ns work_sum_ns rx_lost gap_max latency_max_us latency_sum_us
  * (counts and maxima over the window's ticks; theta and x now; work in ns of the
- * virtual clock for cip_fw_poll runs that ran a tick). */
+ * virtual clock for cip_fw_poll runs that ran a tick; gap: ticks ARMED since the last
+ * applied COMMAND, 0 at a tick that applied one; latency over the applied COMMANDs,
+ * from the latch of the STATE each answers to its arrival, spec 7.6). */
 static void monitor_tick(uint32_t work_ns)
 {
     uint32_t theta = abs_micro(rig.pend.theta), x = abs_micro(cart_x());
+    uint32_t state_seq = fw.dev.tx_seq - 1u; /* STATE is the tick's last frame */
+    states[state_seq % STATE_RING].seq = state_seq;
+    states[state_seq % STATE_RING].t_us = fw.next_tick_us - CIP_TICK_US;
+    int applied = fw.dev.command_seq != win.last_command_seq;
     win.ticks++;
     win.armed += fw.dev.mode == CIP_MODE_ARMED;
-    win.applied += fw.dev.command_seq != win.last_command_seq;
+    win.applied += (uint32_t)applied;
     win.last_command_seq = fw.dev.command_seq;
+    since_command = fw.dev.mode != CIP_MODE_ARMED ? 0u : applied ? 0u : since_command + 1u;
+    win.gap_max = since_command > win.gap_max ? since_command : win.gap_max;
+    if (applied) {
+        uint32_t k = fw.dev.command_state_seq % STATE_RING;
+        uint32_t latency = 0xFFFFFFFFu; /* not a STATE of the last STATE_RING ticks */
+        if (states[k].seq == fw.dev.command_state_seq) {
+            latency = fw.dev.command_rx_us - states[k].t_us;
+            win.latency_sum_us += latency;
+        }
+        win.latency_max_us = latency > win.latency_max_us ? latency : win.latency_max_us;
+    }
     win.theta_max_urad = theta > win.theta_max_urad ? theta : win.theta_max_urad;
     win.x_max_um = x > win.x_max_um ? x : win.x_max_um;
     win.work_max_ns = work_ns > win.work_max_ns ? work_ns : win.work_max_ns;
     win.work_sum_ns += work_ns;
     if (win.ticks < MONITOR_EVERY)
         return;
-    char text[200];
+    char text[256];
     char *p = text;
     p = put_u32(p, fw.ticks - 1u);
     p = put_u32(p, fw.next_tick_us - CIP_TICK_US);
@@ -287,6 +314,9 @@ static void monitor_tick(uint32_t work_ns)
     p = put_u32(p, win.work_max_ns);
     p = put_u32(p, win.work_sum_ns);
     p = put_u32(p, link.rx_lost);
+    p = put_u32(p, win.gap_max);
+    p = put_u32(p, win.latency_max_us);
+    p = put_u32(p, win.latency_sum_us);
     *p++ = '\n';
     monitor_write(text + 1, (size_t)(p - text - 1));
     uint32_t seq = win.last_command_seq;

@@ -109,6 +109,9 @@ class Window:
     work_max_ns: int
     work_sum_ns: int
     rx_lost: int
+    gap_max: int
+    latency_max_us: int
+    latency_sum_us: int
 
 
 class Emulator:
@@ -289,6 +292,17 @@ def _starved(windows: list[Window]) -> str | None:
     return None
 
 
+def _figures(windows: list[Window]) -> str:
+    """The run in one line: applied share, worst gap, latency, late ticks."""
+    ticks = sum(w.ticks for w in windows)
+    applied = sum(w.applied for w in windows)
+    late = sum(w.late for w in windows)
+    return (f'applied {applied / max(1, ticks):.1%} of {ticks} ticks, worst gap '
+            f'{max((w.gap_max for w in windows), default=0)} ticks, latency mean '
+            f'{sum(w.latency_sum_us for w in windows) / max(1, applied):.0f} us max '
+            f'{max(w.latency_max_us for w in windows)} us, late ticks {late}')
+
+
 def test_rig_graph_balances_for_60_s_on_the_emulated_chip(
         emulator: Emulator, tmp_path: Path) -> None:
     for attempt in (1, 2):
@@ -322,9 +336,10 @@ def test_rig_graph_balances_for_60_s_on_the_emulated_chip(
             applied = sum(w.applied for w in window) / sum(w.ticks for w in window)
             assert applied > 0.5, f'commands applied at {applied:.1%} of the ticks'
             assert window[-1].rx_lost == 0  # the receive ring never overflowed
+            print(f'\n{_figures(window)}')
             return
         except AssertionError as err:
             reason = _starved(window)
             if reason is None or attempt == 2:
-                raise
-            note_retry(f'{reason} ({" ".join(str(err).split())[:120]})')
+                raise AssertionError(f'{err} ({_figures(window)})') from err
+            note_retry(f'{reason} ({" ".join(str(err).split())[:120]}; {_figures(window)})')

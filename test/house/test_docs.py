@@ -10,7 +10,7 @@ import pytest
 from cip_ros.tools.programs import PROGRAMS
 from cip_ros.tools.reference import PAGES, stale
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / 'README.md').read_text()
 README_MAX_BYTES = 10 * 1024
 LINK = re.compile(r'\]\(([^)#\s]+)(?:#[^)]*)?\)')

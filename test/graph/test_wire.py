@@ -4,7 +4,7 @@ Every reader result is compared with what ``rclpy.serialization.deserialize_mess
 makes of the same bytes; every writer's bytes must deserialise to the message the
 ``*_to_msg`` builder makes (for the DiagnosticArray, one built here field by field) and
 be the bytes rosbags' serialiser makes of it: no trailing bytes, padding zeroed.
-Malformed input must raise MessageError and nothing else. test/test_bag_readers.py
+Malformed input must raise MessageError and nothing else. test/bags/test_bag_readers.py
 reads the writers' messages with rosbags, mcap-ros2 and rclpy.
 """
 

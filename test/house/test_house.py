@@ -20,7 +20,7 @@ import sys
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / 'cip_ros'
 ROS_FREE = ('core', 'sim', 'device', 'graph', 'bags', 'analysis', 'studies')
 MAX_NODE_LINES = 300
@@ -121,3 +121,14 @@ def test_functions_are_short_or_say_why_not() -> None:
             if length > MAX_FUNCTION_LINES and LONG_REASON not in (ast.get_docstring(node) or ''):
                 long.append(f'{path.relative_to(ROOT)}:{node.lineno} {node.name} ({length} lines)')
     assert not long, long
+
+
+def test_every_test_module_has_its_tier() -> None:
+    sys.path.insert(0, str(ROOT / 'test'))
+    try:
+        from conftest import tier_of
+    finally:
+        sys.path.pop(0)
+    untiered = [p.relative_to(ROOT).as_posix() for p in sorted((ROOT / 'test').rglob('test_*.py'))
+                if tier_of(p) is None]
+    assert untiered == [], untiered

@@ -57,7 +57,7 @@ from cip_ros.ros.base import CipNode
 from cip_ros.ros.spin import spin_nodes
 
 BIN = Path(sys.executable).parent
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CLASSES: dict[str, type[CipNode]] = {
     'plant_sim': PlantSim, 'encoder_driver': EncoderDriver, 'state_estimator': StateEstimator,
     'controller': ControllerNode, 'stepper_driver': StepperDriverNode, 'recorder': Recorder}

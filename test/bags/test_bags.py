@@ -27,7 +27,7 @@ from cip_ros.bags.repair import repair_bag
 from cip_ros.bags.writer import BagWriter, MetadataValue, qos_profile_yaml, ros_typestore
 from cip_ros.tools import repair
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 JS = 'sensor_msgs/msg/JointState'
 AS = 'geometry_msgs/msg/AccelStamped'
 

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import textwrap
 from typing import Any
+from unittest import mock
 
 from mcap.reader import make_reader
 import numpy as np
@@ -32,7 +33,7 @@ from cip_ros.bags.mcap_storage import StorageFile
 from cip_ros.bags.repair import repair_bag
 from cip_ros.bags.writer import BagFailure, BagWriter, qos_profile_yaml, ros_typestore
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 JS = 'sensor_msgs/msg/JointState'
 AS = 'geometry_msgs/msg/AccelStamped'
 TOPICS = [('/cip/joint_states', JS), ('/cip/state_estimate', JS), ('/cip/command', AS)]
@@ -348,9 +349,14 @@ def _disk_of(monkeypatch: pytest.MonkeyPatch, limit: int) -> None:
 
 def _record(bag: Path, storage: str, n: int = 2000,
             failures: list[BagFailure] | None = None) -> BagWriter:
+    """A bag of ``n`` samples of TOPICS, flushed by log time only.
+
+    The writer also flushes when ``flush_period_s`` of wall-clock time has passed; with
+    the clock standing still, every recording of the same messages has the same chunks.
+    """
     writer = BagWriter(bag, storage=storage, flush_period_s=0.05,
                        on_failure=None if failures is None else failures.append)
-    with writer:
+    with mock.patch.object(writer_module.time, 'monotonic', return_value=0.0), writer:
         for topic, msgtype in TOPICS:
             writer.add_topic(topic, msgtype, 'reliable')
         for topic, log, data in _messages(n):

@@ -48,7 +48,7 @@ from cip_ros.device.virtual import Faults, Reported
 from cip_ros.nodes.rig_bridge import RigBridge
 from cip_ros.ros import conversions as conv
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 10.0
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
 

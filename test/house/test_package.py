@@ -27,7 +27,7 @@ import yaml
 from cip_ros.core.config import Config
 from cip_ros.graph.topics import CART_JOINT, NAMESPACE, PENDULUM_JOINT
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGE_XML = ET.parse(ROOT / 'package.xml').getroot()
 
 KILTED = 'kilted/distribution.yaml'
@@ -89,13 +89,13 @@ AWAITING_USER: dict[str, str] = {}
 TEST_KEYS = {
     'python3-pytest': ('pytest.ini', '[pytest]'),
     'python3-pytest-timeout': ('pytest.ini', 'timeout ='),
-    'python3-crcmod': ('test/test_device_codec.py', 'import crcmod'),
-    'python3-ruff-pip': ('test/test_lint.py', "'ruff'"),
-    'python3-mypy': ('test/test_lint.py', "'mypy'"),
+    'python3-crcmod': ('test/device/test_codec.py', 'import crcmod'),
+    'python3-ruff-pip': ('test/house/test_lint.py', "'ruff'"),
+    'python3-mypy': ('test/house/test_lint.py', "'mypy'"),
     'python3-types-pyyaml': ('mypy.ini', 'strict = True'),
-    'python3-colcon-common-extensions': ('test/test_graph.py', "'colcon', 'build'"),
+    'python3-colcon-common-extensions': ('test/nodes/test_processes.py', "'colcon', 'build'"),
     'ament_package': ('package.xml', '<build_type>ament_python</build_type>'),
-    'python3-catkin-pkg-modules': ('test/test_package.py', 'from catkin_pkg'),
+    'python3-catkin-pkg-modules': ('test/house/test_package.py', 'from catkin_pkg'),
 }
 """Test dependencies (rosdep/python.yaml, ament_package in kilted/distribution.yaml) and
 the file and text that show the suite uses each: mypy --strict needs the yaml stubs,
@@ -141,7 +141,7 @@ PACKAGE_FILES = sorted((ROOT / 'cip_ros').rglob('*.py')) + sorted(
     (ROOT / 'launch').glob('*.launch.py'))
 PACKAGE_IMPORTS = _imports(PACKAGE_FILES)
 THIRD_PARTY = _third_party(PACKAGE_IMPORTS, {'cip_ros'})
-TEST_FILES = sorted((ROOT / 'test').glob('*.py'))
+TEST_FILES = sorted((ROOT / 'test').rglob('*.py'))
 TEST_THIRD_PARTY = _third_party(_imports(TEST_FILES),
                                 {'cip_ros', *(p.stem for p in TEST_FILES)})
 

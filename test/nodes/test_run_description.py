@@ -24,7 +24,7 @@ from rosbags.highlevel import AnyReader
 from cip_ros.analysis import load_run
 
 BIN = Path(sys.executable).parent
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PARAMS = ROOT / 'config' / 'cip_ros.yaml'
 
 

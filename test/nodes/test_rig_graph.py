@@ -64,7 +64,7 @@ from cip_ros.device.trace import TraceRow
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 from cip_ros.ros import conversions as conv
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
 START_S = 90.0
 TIMEOUT_S = 0.1

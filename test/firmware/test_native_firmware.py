@@ -44,7 +44,7 @@ from cip_ros.device.errors import ProtocolError
 from cip_ros.device.link import LinkEvent, SerialLink
 from cip_ros.device.protocol import DeviceMode, Fault, NakReason, Status
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FIRMWARE = ROOT / 'firmware'
 VECTORS = ROOT / 'test' / 'data' / 'device_protocol_vectors.txt'
 WAIT_S = 30.0

@@ -34,7 +34,7 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from cip_ros.analysis.synthetic import LoopSignals, write_loop_bag
+from cip_ros.testing.synthetic import LoopSignals, write_loop_bag
 
 TARGET_LONGEST_S = 8.0
 TARGET_RSS_MB = 500.0

@@ -24,14 +24,14 @@ import time
 
 import numpy as np
 
-from cip_ros.analysis.synthetic import (
+from cip_ros.bags.writer import BagWriter, ros_typestore
+from cip_ros.graph.topics import DIAGNOSTIC_ARRAY, LOOP_TOPICS
+from cip_ros.testing.synthetic import (
     loop_topic_values,
     LoopSignals,
     serialize_topic,
     TopicValues,
 )
-from cip_ros.bags.writer import BagWriter, ros_typestore
-from cip_ros.graph.topics import DIAGNOSTIC_ARRAY, LOOP_TOPICS
 
 RATE_HZ = 1000.0
 VARIANTS = (('mcap', 'none'), ('mcap', 'zstd'), ('sqlite3', 'none'))

@@ -1,13 +1,13 @@
 """Vectorised decoding of the graph's fixed-layout CDR messages (ROS-free).
 
-rosbags' generic deserialiser builds one Python object per message (about 2 us each),
-too slow for the ~800,000 messages of a 100 s run. The loop's messages have a layout
-that never changes within a topic (same frame_id, same joint names, same array
-lengths), so messages of equal byte length are stacked into one ``(n, length)`` uint8
-matrix, the layout is parsed once from the first row, every row is checked to share its
-structural bytes (string and sequence lengths, the strings themselves), and stamps and
-float64 arrays are read as column views. Rows that differ go through the per-message
-parser :func:`cip_ros.graph.wire.parse_message`, which also describes the CDR layout rules.
+rosbags' generic deserialiser builds one Python object per message, too slow for the
+loop topics of a long run. The loop's messages have a layout that never changes within a
+topic (same frame_id, same joint names, same array lengths), so messages of equal byte
+length are stacked into one ``(n, length)`` uint8 matrix, the layout is parsed once from
+the first row, every row is checked to share its structural bytes (string and sequence
+lengths, the strings themselves), and stamps and float64 arrays are read as column views.
+Rows that differ go through the per-message parser
+:func:`cip_ros.graph.wire.parse_message`, which also describes the CDR layout rules.
 """
 
 from __future__ import annotations

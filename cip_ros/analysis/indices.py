@@ -35,8 +35,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cip_ros.analysis.decoding import FIELDS, Part, STAMPS, TopicRequest
-from cip_ros.analysis.loading import iter_decoded
 from cip_ros.analysis.model import RunData
+from cip_ros.analysis.records import iter_decoded
 from cip_ros.analysis.stamp_order import (
     DEFAULT_HOLDBACK_NS,
     Slice,
@@ -282,7 +282,7 @@ class ColumnReader:
     """Turns decoded parts into (stamps, logs, storage order, value columns) per topic.
 
     Remembers which fields and names ever occurred, so a column no message carries is
-    reported as :meth:`cip_ros.analysis.model.TopicSeries.column` reports it.
+    reported as :meth:`cip_ros.analysis.records.TopicSeries.column` reports it.
     """
 
     def __init__(self, run: RunData, columns: Mapping[str, tuple[Column, ...]]) -> None:

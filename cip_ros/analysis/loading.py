@@ -11,12 +11,13 @@ summary, or the sqlite3 ``topics`` table) and picks the route the messages will 
     One ``SELECT`` over the messages table, a block of rows at a time
     (:mod:`cip_ros.analysis.sqlite_route`).
 ``anyreader``
-    rosbags' ``AnyReader`` (about 2.4 us per message): bags compressed by
+    rosbags' ``AnyReader``, one message at a time: bags compressed by
     rosbag2_compression, MCAP files without summary or message indexes, and the
     reference the fast routes are tested against.
 
 Every route yields bounded batches in storage order, so memory does not grow with the
-length of the bag; :func:`read_series` gathers one topic into numpy arrays when asked.
+length of the bag; :mod:`cip_ros.analysis.records` decodes them and gathers one topic
+into numpy arrays when asked.
 """
 
 from __future__ import annotations
@@ -30,11 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cip_ros.analysis import mcap_index, sqlite_route
-from cip_ros.analysis.cdr import DecodedBlock
 from cip_ros.analysis.decoding import (
     Batch,
-    decode_raw,
-    Part,
     raw_from_bytes,
     RawMessages,
     STAMPED_FIRST_FIELDS,
@@ -45,12 +43,12 @@ from cip_ros.analysis.metadata import (
     guess_time_base,
     HEURISTIC_SAMPLES,
     loop_namespace,
-    read_bag_info,
-    run_metadata,
     TimeBase,
 )
-from cip_ros.analysis.model import RunData, TopicInfo, TopicSeries
+from cip_ros.analysis.model import RunData
+from cip_ros.analysis.records import iter_decoded, TopicInfo
 from cip_ros.bags.errors import BagError
+from cip_ros.bags.metadata import read_bag_info, run_metadata
 from cip_ros.graph.topics import ENCODER_COUNTS
 
 _LOG = logging.getLogger(__name__)
@@ -316,107 +314,15 @@ def _heuristic_time_base(run: RunData) -> TimeBase:
     logs: list[NDArray[np.int64]] = []
     stamps: list[NDArray[np.int64]] = []
     seqs: list[NDArray[np.int64]] = []
-    for batch in run.batches({reference: TopicRequest('stamps')}):
-        for raw in batch.get(reference, []):
-            for part in decode_raw(raw, reference, run.catalogue[reference].msgtype, True,
-                                   TopicRequest('stamps')):
-                if part.stamp_ns is not None:
-                    logs.append(part.log_ns)
-                    stamps.append(part.stamp_ns)
-                    seqs.append(part.seq)
+    for decoded in iter_decoded(run, {reference: TopicRequest('stamps')}):
+        for part in decoded.get(reference, []):
+            if part.stamp_ns is not None:
+                logs.append(part.log_ns)
+                stamps.append(part.stamp_ns)
+                seqs.append(part.seq)
         if sum(s.size for s in seqs) >= HEURISTIC_SAMPLES:
             break
     if not logs:
         return TimeBase(stamps_wall=False, log_wall=True, source='heuristic')
     first = np.argsort(np.concatenate(seqs), kind='stable')[:HEURISTIC_SAMPLES]
     return guess_time_base(np.concatenate(logs)[first], np.concatenate(stamps)[first])
-
-
-def iter_decoded(run: RunData, requests: Mapping[str, TopicRequest]
-                 ) -> Iterator[dict[str, list[Part]]]:
-    """Decoded parts of the requested topics, one storage batch at a time.
-
-    Raises
-    ------
-    BagError
-        If the bag cannot be read or a message cannot be decoded.
-    """
-    for batch in run.batches(requests):
-        decoded: dict[str, list[Part]] = {}
-        for topic, raws in batch.items():
-            info = run.catalogue[topic]
-            for raw in raws:
-                decoded.setdefault(topic, []).extend(
-                    decode_raw(raw, topic, info.msgtype, info.stamped, requests[topic]))
-        yield decoded
-
-
-def iter_parts(run: RunData, requests: Mapping[str, TopicRequest]
-               ) -> Iterator[tuple[str, Part]]:
-    """Decoded parts of the requested topics, in storage order batch by batch.
-
-    Raises
-    ------
-    BagError
-        If the bag cannot be read or a message cannot be decoded.
-    """
-    for decoded in iter_decoded(run, requests):
-        for topic, parts in decoded.items():
-            for part in parts:
-                yield topic, part
-
-
-def read_series(run: RunData, info: TopicInfo) -> TopicSeries:
-    """Every message of one topic, decoded, sorted by log time (then storage order).
-
-    Raises
-    ------
-    BagError
-        If the bag cannot be read or a message cannot be decoded.
-    """
-    parts = [part for _, part in iter_parts(run, {info.name: TopicRequest('fields')})]
-    return assemble_series(info, parts)
-
-
-def assemble_series(info: TopicInfo, parts: list[Part]) -> TopicSeries:
-    """One :class:`TopicSeries` of decoded parts (names and fields merged, NaN-filled)."""
-    empty = np.zeros(0, dtype=np.int64)
-    if not parts:
-        return TopicSeries(info.name, info.msgtype, empty, empty.copy() if info.stamped
-                           else None)
-    log_ns = np.concatenate([p.log_ns for p in parts])
-    order = np.lexsort((np.concatenate([p.seq for p in parts]), log_ns))
-    blocks = [p.block for p in parts if p.block is not None]
-    stamps = None if not info.stamped else np.concatenate(
-        [p.stamp_ns if p.stamp_ns is not None else empty for p in parts])
-    if not blocks or len(blocks) != len(parts):
-        return TopicSeries(info.name, info.msgtype, log_ns[order],
-                           None if stamps is None else stamps[order])
-    names, fields = _merged_fields(blocks, int(log_ns.size))
-    assert stamps is not None
-    return TopicSeries(info.name, info.msgtype, log_ns[order], stamps[order], tuple(names),
-                       {key: values[order] for key, values in fields.items()})
-
-
-def _merged_fields(blocks: list[DecodedBlock], total: int
-                   ) -> tuple[list[str], dict[str, NDArray[np.float64]]]:
-    """Union of the blocks' names (extra entries as ``#i``) and their fields, stacked."""
-    names: list[str] = []
-    keys: list[str] = []
-    for block in blocks:
-        names.extend(n for n in block.names if n not in names)
-        for key, values in block.fields.items():
-            if key not in keys:
-                keys.append(key)
-            names.extend(f'#{i}' for i in range(len(block.names), values.shape[1])
-                         if f'#{i}' not in names)
-    fields = {key: np.full((total, len(names)), np.nan) for key in keys}
-    start = 0
-    for block in blocks:
-        n = block.stamp_ns.size
-        for key, values in block.fields.items():
-            cols = [names.index(block.names[i] if i < len(block.names) else f'#{i}')
-                    for i in range(values.shape[1])]
-            fields[key][start:start + n, cols] = values
-        start += n
-    return names, fields

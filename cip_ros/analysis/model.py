@@ -4,13 +4,12 @@
 bag's metadata and index say: the run metadata, the topics with their types and message
 counts, the namespace and the time base. Messages stay in the bag: the analysis streams
 them (:meth:`RunData.batches`), and :meth:`RunData.series` reads one topic into a
-:class:`TopicSeries` of numpy arrays when asked.
+:class:`~cip_ros.analysis.records.TopicSeries` of numpy arrays when asked.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
@@ -19,79 +18,10 @@ from numpy.typing import NDArray
 
 from cip_ros.analysis.decoding import Batch, TopicRequest
 from cip_ros.analysis.metadata import TimeBase
+from cip_ros.analysis.records import iter_parts, read_series, TopicInfo, TopicSeries
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.metadata import MetadataValue
 from cip_ros.graph.topics import Topic
-
-
-@dataclass(frozen=True)
-class TopicSeries:
-    """Every message of one topic, sorted by log time.
-
-    Attributes
-    ----------
-    topic, msgtype : str
-    log_time_ns : (n,) int64
-        Receive time the recorder stored (rosbag2's timestamp), ns.
-    stamp_ns : (n,) int64 or None
-        ``header.stamp`` (the stamp of the encoder sample the message derives from), ns;
-        None for types without a leading stamp.
-    names : tuple of str
-        Column names of ``fields``: joint names, or x, y, z for accelerations.
-    fields : dict of str to (n, len(names)) float64
-        ``position``/``velocity``/``effort`` (JointState, in the topic's units) or
-        ``linear``/``angular`` (AccelStamped, m/s^2 and rad/s^2); NaN where a message
-        lacks the entry. Fields empty in every message are left out.
-    """
-
-    topic: str
-    msgtype: str
-    log_time_ns: NDArray[np.int64]
-    stamp_ns: NDArray[np.int64] | None
-    names: tuple[str, ...] = ()
-    fields: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
-
-    @property
-    def count(self) -> int:
-        """Number of messages."""
-        return int(self.log_time_ns.size)
-
-    def column(self, field_name: str, name: str) -> NDArray[np.float64]:
-        """One column, e.g. ``column('position', 'cart')`` or ``column('linear', 'x')``.
-
-        Raises
-        ------
-        BagError
-            If the field or the name is not in this topic.
-        """
-        values = self.fields.get(field_name)
-        if values is None:
-            msg = (f'{self.topic} ({self.msgtype}) has no {field_name!r} values; it has '
-                   f'{", ".join(self.fields) or "none"}')
-            raise BagError(msg)
-        if name not in self.names:
-            msg = f'{self.topic} has no column {name!r}; names are {list(self.names)}'
-            raise BagError(msg)
-        return values[:, self.names.index(name)]
-
-
-@dataclass(frozen=True)
-class TopicInfo:
-    """A topic as the bag's index lists it.
-
-    Attributes
-    ----------
-    name, msgtype : str
-    count : int
-        Messages of the topic (the storage file's statistics, else metadata.yaml).
-    stamped : bool
-        The type's first field is a ``std_msgs/Header`` or a ``builtin_interfaces/Time``.
-    """
-
-    name: str
-    msgtype: str
-    count: int
-    stamped: bool
 
 
 class MessageRoute(Protocol):
@@ -211,8 +141,6 @@ class RunData:
         BagError
             If the bag does not record the topic or a message cannot be decoded.
         """
-        from cip_ros.analysis.loading import read_series
-
         return read_series(self, self.info(topic))
 
     def time_s(self, topic: Topic | str) -> NDArray[np.float64]:
@@ -238,8 +166,6 @@ class RunData:
         return self.route.batches(requests)
 
     def _earliest_loop_stamp(self) -> int:
-        from cip_ros.analysis.loading import iter_parts
-
         earliest: int | None = None
         for _, part in iter_parts(self, dict.fromkeys(self.loop_topics(),
                                                       TopicRequest('stamps'))):

@@ -12,6 +12,10 @@ by key: ``version``, ``storage_identifier``, ``duration``, ``starting_time``,
 Run metadata (controller, alpha, scenario, mode, ``time_base``...) lives in
 ``custom_data`` as strings (numbers, booleans and null as JSON), and typed in the
 sidecar ``run.yaml`` that is written as soon as it is set.
+
+Both files are read here, for the analysis and for repair alike:
+:func:`read_metadata_document` parses one, :func:`read_bag_info` checks a bag's
+metadata.yaml, :func:`run_metadata` merges the run metadata of the two.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from typing import Any
 import yaml
 
 from cip_ros.bags.errors import BagError
+from cip_ros.core import config
 from cip_ros.core.errors import ConfigError
 
 METADATA_VERSION = 9
@@ -56,6 +61,11 @@ INFINITE_DURATION = {'sec': 9223372036, 'nsec': 854775807}
 """rmw's ``RMW_DURATION_INFINITE`` as rosbag2 writes it in a QoS profile."""
 
 MetadataValue = str | int | float | bool | None
+
+INFO_LISTS = ('relative_file_paths', 'topics_with_message_count', 'files')
+"""Entries of ``rosbag2_bagfile_information`` that are lists when present."""
+
+_LOADER: Any = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 
 _QOS_PRESETS: dict[str, tuple[str, str, int]] = {
     # name: (reliability, durability, keep_last depth)
@@ -309,3 +319,124 @@ def _write_atomically(target: Path, text: str) -> None:
     except OSError:
         tmp.unlink(missing_ok=True)
         raise
+
+
+# -- reading metadata.yaml and run.yaml ----------------------------------------------------
+
+def read_metadata_document(path: Path) -> Any:
+    """Parsed YAML of a bag's metadata.yaml or of its run.yaml.
+
+    Raises
+    ------
+    BagError
+        If it cannot be read, is not UTF-8 or not YAML (one line naming the file and why).
+    """
+    what = 'run metadata' if path.name == METADATA_SIDECAR else 'bag metadata'
+    try:
+        return config.read_yaml(path, what, _LOADER)
+    except ConfigError as err:
+        raise BagError(str(err)) from err
+
+
+def bag_info_of(document: Any, meta: Path) -> dict[str, Any]:
+    """``rosbag2_bagfile_information`` of a parsed metadata.yaml, its shape checked.
+
+    Parameters
+    ----------
+    document : Any
+        What :func:`read_metadata_document` returned for ``meta``.
+    meta : Path
+        The metadata.yaml, named in the errors.
+
+    Raises
+    ------
+    BagError
+        If it is no mapping, an entry of :data:`INFO_LISTS` is no list, or
+        ``custom_data`` is no mapping.
+    """
+    info = document.get('rosbag2_bagfile_information') if isinstance(document, dict) else None
+    if not isinstance(info, dict):
+        msg = f'{meta} has no rosbag2_bagfile_information mapping'
+        raise BagError(msg)
+    for key in INFO_LISTS:
+        if info.get(key) is not None and not isinstance(info[key], list):
+            msg = (f'{meta}: rosbag2_bagfile_information.{key} must be a list, not '
+                   f'{type(info[key]).__name__}')
+            raise BagError(msg)
+    custom = info.get('custom_data')
+    if custom is not None and not isinstance(custom, dict):
+        msg = f'{meta}: custom_data must be a mapping, not {type(custom).__name__}'
+        raise BagError(msg)
+    return info
+
+
+def read_bag_info(bag: Path) -> dict[str, Any]:
+    """``rosbag2_bagfile_information`` of a bag's metadata.yaml.
+
+    Raises
+    ------
+    BagError
+        If the folder or its metadata.yaml is missing or unreadable, or of the wrong shape
+        (:func:`bag_information`).
+    """
+    if not bag.is_dir():
+        what = 'does not exist' if not bag.exists() else 'is not a folder'
+        msg = f'bag {bag} {what}; a rosbag2 bag is a folder with metadata.yaml'
+        raise BagError(msg)
+    meta = bag / METADATA_FILE
+    if not meta.is_file():
+        storage = sorted(p.name for p in bag.iterdir() if p.suffix in ('.mcap', '.db3'))
+        hint = (f'; it holds {", ".join(storage)}: a recording that was killed, or stopped '
+                f'by a full disk? run `repair {bag}` first') if storage else ''
+        msg = f'{bag} is not a rosbag2 bag: no metadata.yaml{hint}'
+        raise BagError(msg)
+    return bag_info_of(read_metadata_document(meta), meta)
+
+
+def custom_data_metadata(info: Mapping[str, Any]) -> dict[str, MetadataValue] | None:
+    """Run metadata of metadata.yaml's ``custom_data``, decoded; None without that mapping."""
+    custom = info.get('custom_data')
+    if not isinstance(custom, dict):
+        return None
+    return {str(k): decode_metadata_value(str(v)) for k, v in custom.items()}
+
+
+def sidecar_metadata(document: Any) -> dict[str, MetadataValue] | None:
+    """Run metadata of a parsed run.yaml; None without a ``custom_data`` mapping.
+
+    Values other than str, int, float, bool and None are left out.
+    """
+    typed = document.get('custom_data') if isinstance(document, dict) else None
+    if not isinstance(typed, dict):
+        return None
+    return {str(k): v for k, v in typed.items()
+            if v is None or isinstance(v, (str, int, float, bool))}
+
+
+def run_metadata(bag: Path, info: Mapping[str, Any] | None = None) -> dict[str, MetadataValue]:
+    """Run metadata: metadata.yaml ``custom_data``, overridden by the typed ``run.yaml``.
+
+    Parameters
+    ----------
+    bag : Path
+        The bag folder.
+    info : mapping, optional
+        Its ``rosbag2_bagfile_information`` when read already (else :func:`read_bag_info`).
+
+    Raises
+    ------
+    BagError
+        If a file cannot be read, or run.yaml holds something other than a
+        ``custom_data`` mapping.
+    """
+    info = read_bag_info(bag) if info is None else info
+    result = custom_data_metadata(info) or {}
+    sidecar = bag / METADATA_SIDECAR
+    if sidecar.exists():
+        document = read_metadata_document(sidecar)
+        typed = sidecar_metadata(document)
+        if document is not None and typed is None:
+            msg = f'run metadata {sidecar} must hold a custom_data mapping'
+            raise BagError(msg)
+        result.update(typed or {})
+    return result

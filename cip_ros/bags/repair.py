@@ -37,13 +37,14 @@ import yaml
 
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.metadata import (
-    decode_metadata_value,
+    custom_data_metadata,
     METADATA_FILE,
     METADATA_SIDECAR,
     MetadataValue,
+    read_metadata_document,
+    sidecar_metadata,
 )
 from cip_ros.bags.writer import BagWriter, type_hash_of
-from cip_ros.core.config import read_yaml
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.paths import check_output_folder
 
@@ -148,18 +149,55 @@ def find_storage_file(src: Path) -> tuple[Path, str]:
     return files[0], 'mcap' if files[0].suffix == '.mcap' else 'sqlite3'
 
 
-def _read_source_yaml(path: Path, what: str) -> tuple[Any, str | None]:
+def _read_source_yaml(path: Path) -> tuple[Any, str | None]:
     """The parsed YAML of a source's metadata file, or None and the problem in one line.
 
     A damaged metadata file is what repair completes, not a reason to stop.
     """
     try:
-        return read_yaml(path, what, getattr(yaml, 'CSafeLoader', yaml.SafeLoader)), None
-    except ConfigError as err:
+        return read_metadata_document(path), None
+    except BagError as err:
         return None, str(err)
 
 
-def _source_metadata(folder: Path) -> tuple[dict[str, MetadataValue], list[str]]:
+@dataclass(frozen=True)
+class _MetadataYaml:
+    """A source's metadata.yaml, parsed once for everything repair takes from it.
+
+    Attributes
+    ----------
+    present : bool
+        The folder holds a metadata.yaml.
+    document : Any
+        Its parsed YAML (None when absent or unreadable).
+    problem : str or None
+        Why it could not be read.
+    """
+
+    present: bool
+    document: Any = None
+    problem: str | None = None
+
+    @classmethod
+    def read(cls, folder: Path) -> _MetadataYaml:
+        """The metadata.yaml of ``folder``, whatever state it is in."""
+        path = folder / METADATA_FILE
+        if not path.exists():
+            return cls(present=False)
+        document, problem = _read_source_yaml(path)
+        return cls(present=True, document=document, problem=problem)
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """Its rosbag2_bagfile_information, or {}."""
+        if not isinstance(self.document, dict):
+            return {}
+        info = self.document.get('rosbag2_bagfile_information')
+        return info if isinstance(info, dict) else {}
+
+
+def _source_metadata(folder: Path, meta_yaml: _MetadataYaml
+                     ) -> tuple[dict[str, MetadataValue], list[str]]:
     """Run metadata of the sidecar run.yaml, else of metadata.yaml custom_data.
 
     Also returns, as a source problem, why a run.yaml that is there could not be used.
@@ -167,36 +205,23 @@ def _source_metadata(folder: Path) -> tuple[dict[str, MetadataValue], list[str]]
     sidecar = folder / METADATA_SIDECAR
     unusable = None
     if sidecar.exists():
-        document, problem = _read_source_yaml(sidecar, 'run metadata')
-        typed = document.get('custom_data') if isinstance(document, dict) else None
-        if isinstance(typed, dict):
-            return {str(k): v for k, v in typed.items()
-                    if v is None or isinstance(v, (str, int, float, bool))}, []
+        document, problem = _read_source_yaml(sidecar)
+        typed = sidecar_metadata(document)
+        if typed is not None:
+            return typed, []
         unusable = f'an unusable {METADATA_SIDECAR} ({problem or "no custom_data mapping"})'
-    info = _source_info(folder)
-    custom = info.get('custom_data')
-    if isinstance(custom, dict):
-        metadata = {str(k): decode_metadata_value(str(v)) for k, v in custom.items()}
+    metadata = custom_data_metadata(meta_yaml.info)
+    if metadata is not None:
         return metadata, [f'{unusable}: the run metadata of metadata.yaml taken instead'] \
             if unusable else []
     return {}, [f'{unusable}: no run metadata carried over'] if unusable else []
 
 
-def _source_info(folder: Path) -> dict[str, Any]:
-    """rosbag2_bagfile_information of a surviving metadata.yaml, or {}."""
-    path = folder / METADATA_FILE
-    if not path.is_file():
-        return {}
-    document, _ = _read_source_yaml(path, 'bag metadata')
-    info = document.get('rosbag2_bagfile_information') if isinstance(document, dict) else None
-    return info if isinstance(info, dict) else {}
-
-
-def _source_qos(folder: Path) -> dict[str, str]:
+def _source_qos(meta_yaml: _MetadataYaml) -> dict[str, str]:
     """Offered QoS text per topic from a surviving metadata.yaml (sqlite3 keeps its own)."""
     try:
         result: dict[str, str] = {}
-        for item in _source_info(folder).get('topics_with_message_count') or []:
+        for item in meta_yaml.info.get('topics_with_message_count') or []:
             meta = item['topic_metadata']
             qos = meta.get('offered_qos_profiles')
             result[meta['name']] = qos if isinstance(qos, str) else yaml.safe_dump(qos or [])
@@ -365,16 +390,14 @@ def _copy_sqlite_topics(conn: sqlite3.Connection, writer: BagWriter,
     return names
 
 
-def _metadata_problems(folder: Path, counts: dict[str, int]) -> list[str]:
+def _metadata_problems(meta_yaml: _MetadataYaml, counts: dict[str, int]) -> list[str]:
     """How a source's metadata.yaml disagrees with the messages recovered."""
-    path = folder / METADATA_FILE
-    if not path.exists():
+    if not meta_yaml.present:
         return ['no metadata.yaml']
-    document, problem = _read_source_yaml(path, 'bag metadata')
-    if problem is not None:
-        return [f'an unreadable metadata.yaml ({problem})']
+    if meta_yaml.problem is not None:
+        return [f'an unreadable metadata.yaml ({meta_yaml.problem})']
     try:
-        info = (document or {}).get('rosbag2_bagfile_information') or {}
+        info = (meta_yaml.document or {}).get('rosbag2_bagfile_information') or {}
         claimed = {str(item['topic_metadata']['name']): int(item['message_count'])
                    for item in info.get('topics_with_message_count') or []}
     except (AttributeError, KeyError, TypeError, ValueError) as err:
@@ -421,15 +444,16 @@ def repair_bag(src: str | Path, dst: str | Path | None = None) -> RepairReport:
     except ConfigError as err:
         raise BagError(str(err)) from err
     folder = storage_file.parent
-    metadata, lost = _source_metadata(folder)
+    meta_yaml = _MetadataYaml.read(folder)
+    metadata, lost = _source_metadata(folder, meta_yaml)
     stats = _Stats()
     try:
         with BagWriter(destination, storage=storage) as writer:
             if metadata:
                 writer.set_metadata(metadata)
             if storage == 'mcap':
-                problems, discarded = _repair_mcap(storage_file, writer, _source_qos(folder),
-                                                   stats)
+                problems, discarded = _repair_mcap(storage_file, writer,
+                                                   _source_qos(meta_yaml), stats)
             else:
                 problems, discarded = _repair_sqlite(storage_file, writer, stats), 0
     except BagError:
@@ -440,7 +464,7 @@ def repair_bag(src: str | Path, dst: str | Path | None = None) -> RepairReport:
         msg = (f'{storage_file} holds no complete MCAP chunk: the recorder was killed before '
                f'its first flush, nothing to recover')
         raise BagError(msg)
-    problems = _metadata_problems(folder, stats.counts) + lost + problems
+    problems = _metadata_problems(meta_yaml, stats.counts) + lost + problems
     return RepairReport(
         source=source, destination=destination, storage=storage,
         message_counts=dict(stats.counts), source_was_complete=not problems,

@@ -22,7 +22,12 @@ from cip_ros.analysis import (
     to_json,
 )
 from cip_ros.analysis.cdr import decode_rows, stack_messages
-from cip_ros.analysis.synthetic import (
+from cip_ros.bags.errors import BagError
+from cip_ros.bags.writer import BagWriter, ros_typestore
+from cip_ros.core.errors import ConfigError, MessageError
+from cip_ros.core.paper import TABLE_II, TABLE_III
+from cip_ros.graph.wire import parse_message
+from cip_ros.testing.synthetic import (
     accel_stamped_cdr,
     joint_state_cdr,
     loop_topic_values,
@@ -30,11 +35,6 @@ from cip_ros.analysis.synthetic import (
     serialize_topic,
     write_loop_bag,
 )
-from cip_ros.bags.errors import BagError
-from cip_ros.bags.writer import BagWriter, ros_typestore
-from cip_ros.core.errors import ConfigError, MessageError
-from cip_ros.core.paper import TABLE_II, TABLE_III
-from cip_ros.graph.wire import parse_message
 from cip_ros.tools import analyze
 
 JS = 'sensor_msgs/msg/JointState'

@@ -23,16 +23,16 @@ from rosbags.highlevel import AnyReader
 from cip_ros.analysis import analyze_run, load_run, RunAnalysis
 from cip_ros.analysis.figures import MinMaxDecimator
 from cip_ros.analysis.stamp_order import StampMerger, StampOrderError
-from cip_ros.analysis.synthetic import (
+from cip_ros.bags.errors import BagError
+from cip_ros.bags.writer import BagWriter, ros_typestore
+from cip_ros.core.metrics import compute_metrics
+from cip_ros.graph.topics import LOOP_TOPICS
+from cip_ros.testing.synthetic import (
     loop_topic_values,
     LoopSignals,
     serialize_topic,
     WALL_START_NS,
 )
-from cip_ros.bags.errors import BagError
-from cip_ros.bags.writer import BagWriter, ros_typestore
-from cip_ros.core.metrics import compute_metrics
-from cip_ros.graph.topics import LOOP_TOPICS
 
 RATE_HZ = 500.0
 N = 10_000  # 20 s

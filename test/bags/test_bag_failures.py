@@ -26,12 +26,12 @@ from rosbags.highlevel import AnyReader
 import yaml
 
 from cip_ros.analysis import analyze_run, load_run
-from cip_ros.analysis.synthetic import accel_stamped_cdr, joint_state_cdr
 from cip_ros.bags import writer as writer_module
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.mcap_storage import StorageFile
 from cip_ros.bags.repair import repair_bag
 from cip_ros.bags.writer import BagFailure, BagWriter, qos_profile_yaml, ros_typestore
+from cip_ros.testing.synthetic import accel_stamped_cdr, joint_state_cdr
 
 ROOT = Path(__file__).resolve().parents[2]
 JS = 'sensor_msgs/msg/JointState'
@@ -455,7 +455,7 @@ def test_a_bag_without_room_for_metadata_yaml_is_left_for_repair(
 
 CHILD = textwrap.dedent("""
     import json, resource, signal, sys
-    from cip_ros.analysis.synthetic import accel_stamped_cdr, joint_state_cdr
+    from cip_ros.testing.synthetic import accel_stamped_cdr, joint_state_cdr
     from cip_ros.bags.writer import BagWriter
 
     path, storage, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -523,7 +523,7 @@ def test_a_file_size_limit_ends_the_recording_cleanly(tmp_path: Path, storage: s
 
 def test_the_analysis_reads_a_bag_closed_after_a_failure(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from cip_ros.analysis.synthetic import LoopSignals, write_loop_bag
+    from cip_ros.testing.synthetic import LoopSignals, write_loop_bag
 
     _disk_of(monkeypatch, 600_000)
     t = np.arange(4000) * 1e-3

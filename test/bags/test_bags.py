@@ -21,10 +21,10 @@ from rosbags.rosbag2 import Reader
 import yaml
 
 from cip_ros.analysis import load_run
-from cip_ros.analysis.synthetic import accel_stamped_cdr, joint_state_cdr
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.repair import repair_bag
 from cip_ros.bags.writer import BagWriter, MetadataValue, qos_profile_yaml, ros_typestore
+from cip_ros.testing.synthetic import accel_stamped_cdr, joint_state_cdr
 from cip_ros.tools import repair
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -231,7 +231,7 @@ def test_repair_cli_reports_counts_and_rejects_a_folder_without_a_bag(
 
 CHILD = textwrap.dedent("""
     import signal, struct, sys, time
-    from cip_ros.analysis.synthetic import accel_stamped_cdr, joint_state_cdr
+    from cip_ros.testing.synthetic import accel_stamped_cdr, joint_state_cdr
     from cip_ros.bags.writer import BagWriter
 
     path, storage = sys.argv[1], sys.argv[2]

@@ -30,7 +30,6 @@ from graph_tools import private_domain_id, ROOT
 import pytest
 
 from cip_ros.analysis.metadata import read_bag_info
-from cip_ros.analysis.synthetic import accel_stamped_cdr
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.writer import BagWriter
 from cip_ros.core import config as config_module
@@ -40,6 +39,7 @@ from cip_ros.core.errors import ConfigError
 from cip_ros.core.scenarios import get_scenario, load_scenarios
 from cip_ros.studies import engine as engine_module
 from cip_ros.studies.engine import check_spec, RunSpec
+from cip_ros.testing.synthetic import accel_stamped_cdr
 from cip_ros.tools import arguments, calibrate, experiment, sweep
 from cip_ros.tools.programs import PROGRAMS
 

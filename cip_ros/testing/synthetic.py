@@ -2,7 +2,7 @@
 
 Messages are serialised by rosbags' typestore (``serialize_cdr``), one by one, or, with
 ``fast=True``, by patching stamps and values into a serialised template with numpy (for
-the benchmark's 800,000 messages; the tests check both give the same bytes).
+the benchmarks' long runs; the tests check both give the same bytes).
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def serialize_topic(values: TopicValues, stamps_ns: NDArray[np.int64], *,
     """Every sample's message of one topic as CDR bytes.
 
     ``fast`` patches a template serialised by rosbags instead of serialising each
-    message (equal bytes for these fixed layouts; about 50 times faster).
+    message (equal bytes for these fixed layouts, and no Python object per message).
     """
     n = int(stamps_ns.size)
     for field, array in values.fields.items():

@@ -10,7 +10,12 @@ import math
 from typing import Protocol
 
 from cip_ros.core.config import ControllerConfig, PhysicalParameters
-from cip_ros.core.design import design_ilqr, design_sliding_surface
+from cip_ros.core.design import (
+    design_ilqr,
+    design_sliding_surface,
+    IlqrDesign,
+    SlidingSurfaceDesign,
+)
 from cip_ros.core.errors import ConfigError, DesignError, MessageError
 from cip_ros.core.records import ControlCommand, PlantState
 
@@ -46,13 +51,16 @@ def _check_state(state: PlantState) -> None:
 
 
 class IntegralLqr:
-    """u = -k x_g, eq. (21), with k from eqs. (14)-(15)."""
+    """u = -k x_g, eq. (21), with k from eqs. (14)-(15).
+
+    ``design``: the gain designed already for ``model`` and ``tuning`` (else designed here).
+    """
 
     def __init__(self, model: PhysicalParameters, tuning: ControllerConfig,
-                 dt_s: float) -> None:
+                 dt_s: float, design: IlqrDesign | None = None) -> None:
         if not dt_s > 0.0:
             raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
-        self.design = design_ilqr(model, tuning)
+        self.design = design_ilqr(model, tuning) if design is None else design
         self._k = tuple(float(v) for v in self.design.k)
         self.dt_s = dt_s
         self.integral_m_s = 0.0
@@ -78,13 +86,17 @@ class IntegralLqr:
 
 
 class IntegralSlidingMode:
-    """u = -(c b_g)^-1 (c A_g x_g + k_sw |s|^alpha sgn(s)), eq. (17), s = c x_g."""
+    """u = -(c b_g)^-1 (c A_g x_g + k_sw |s|^alpha sgn(s)), eq. (17), s = c x_g.
+
+    ``design``: the surface designed already for ``model`` and ``tuning`` (else designed
+    here).
+    """
 
     def __init__(self, model: PhysicalParameters, tuning: ControllerConfig,
-                 dt_s: float) -> None:
+                 dt_s: float, design: SlidingSurfaceDesign | None = None) -> None:
         if not dt_s > 0.0:
             raise ConfigError(f'sample time dt = {dt_s!r} s must be > 0')
-        self.design = design_sliding_surface(model, tuning)
+        self.design = design_sliding_surface(model, tuning) if design is None else design
         self._c = tuple(float(v) for v in self.design.c)
         self._ca = tuple(float(v) for v in self.design.c_a)
         self._inv_cb = 1.0 / self.design.c_b
@@ -128,18 +140,25 @@ class IntegralSlidingMode:
 
 
 def make_controller(controller_type: str, model: PhysicalParameters,
-                    tuning: ControllerConfig, dt_s: float) -> IntegralLqr | IntegralSlidingMode:
-    """Build the controller named by ``controller_type`` ('ilqr' or 'smc')."""
+                    tuning: ControllerConfig, dt_s: float,
+                    surface: SlidingSurfaceDesign | None = None
+                    ) -> IntegralLqr | IntegralSlidingMode:
+    """Build the controller named by ``controller_type`` ('ilqr' or 'smc').
+
+    ``surface``: the design of ``model`` and ``tuning`` made already (its LQR gain serves
+    the ILQR); None: designed here.
+    """
     if controller_type == 'ilqr':
-        return IntegralLqr(model, tuning, dt_s)
+        return IntegralLqr(model, tuning, dt_s, None if surface is None else surface.lqr)
     if controller_type == 'smc':
-        return IntegralSlidingMode(model, tuning, dt_s)
+        return IntegralSlidingMode(model, tuning, dt_s, surface)
     raise ConfigError(f'controller_type = {controller_type!r} is not one of ilqr, smc')
 
 
 def transferred(controller_type: str, model: PhysicalParameters, tuning: ControllerConfig,
-                dt_s: float, state: PlantState | None,
-                command_m_s2: float) -> IntegralLqr | IntegralSlidingMode:
+                dt_s: float, state: PlantState | None, command_m_s2: float,
+                surface: SlidingSurfaceDesign | None = None
+                ) -> IntegralLqr | IntegralSlidingMode:
     """A new controller that takes over without a jump (bumpless transfer).
 
     Its integral state is solved for so that its first command at ``state`` equals
@@ -147,7 +166,7 @@ def transferred(controller_type: str, model: PhysicalParameters, tuning: Control
     when no finite integral state does that (an overflow, a zero integral gain), so a change
     that cannot be transferred is refused before it takes effect.
     """
-    law = make_controller(controller_type, model, tuning, dt_s)
+    law = make_controller(controller_type, model, tuning, dt_s, surface)
     if state is None:
         return law
     try:

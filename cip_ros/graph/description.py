@@ -12,6 +12,8 @@ Rules, the same for ``ros2 launch``, the composed executables and the tests:
   the stepper driver (the matched disturbance it injects).
 - ``record: true`` adds the recorder (``bag_path``), and the plant then waits for its
   subscription before the first sample.
+- ``without`` leaves loop nodes out, for stand-ins of one's own (a controller under test,
+  cip_ros.testing): the rig's stand-in and the recorder always run.
 - Every node runs in ``namespace`` (default /cip).
 """
 
@@ -20,7 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-DEFAULT_NAMESPACE = '/cip'
+from cip_ros.graph.topics import NAMESPACE
+
+DEFAULT_NAMESPACE = NAMESPACE
 LOOP_NODES = ('encoder_driver', 'state_estimator', 'controller', 'stepper_driver')
 CLASSES = {
     'plant_sim': 'cip_ros.nodes.plant_sim:PlantSim',
@@ -52,6 +56,8 @@ class GraphArguments:
     scenario: str = ''
     extra: dict[str, Any] = field(default_factory=dict)
     """Further parameters for every node (``-p`` style), after the arguments above."""
+    without: tuple[str, ...] = ()
+    """Loop nodes (LOOP_NODES) left out of the graph."""
 
 
 @dataclass(frozen=True)
@@ -90,7 +96,12 @@ def describe(args: GraphArguments) -> list[NodeLaunch]:
     """The nodes of the graph, in start order (the stand-in for the rig first)."""
     common = overrides(args)
     device = 'plant_sim' if args.sim else 'rig_bridge'
-    names = [device, *LOOP_NODES] + (['recorder'] if args.record else [])
+    unknown = [n for n in args.without if n not in LOOP_NODES]
+    if unknown:
+        raise ValueError(f'without = {", ".join(unknown)}: only loop nodes can be left out '
+                         f'({", ".join(LOOP_NODES)})')
+    loop = [n for n in LOOP_NODES if n not in args.without]
+    names = [device, *loop] + (['recorder'] if args.record else [])
     nodes = []
     for name in names:
         params = dict(common)
@@ -110,15 +121,16 @@ def ros_arguments(node: NodeLaunch, args: GraphArguments) -> list[str]:
     if args.params_file:
         out += ['--params-file', args.params_file]
     for key, value in node.parameters.items():
-        out += ['-p', f'{key}:={_yaml(value)}']
+        out += ['-p', f'{key}:={yaml_value(value)}']
     return out
 
 
-def _yaml(value: Any) -> str:
+def yaml_value(value: Any) -> str:
+    """A parameter value as ``-p name:=VALUE`` writes it."""
     if isinstance(value, bool):
         return 'true' if value else 'false'
     if isinstance(value, (list, tuple)):
-        return '[' + ', '.join(_yaml(v) for v in value) + ']'
+        return '[' + ', '.join(yaml_value(v) for v in value) + ']'
     return str(value)
 
 

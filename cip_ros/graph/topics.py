@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 NAMESPACE = '/cip'
+"""The default namespace of the graph's nodes: the one definition of it."""
 
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 ACCEL_STAMPED = 'geometry_msgs/msg/AccelStamped'

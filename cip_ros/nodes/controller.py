@@ -28,7 +28,7 @@ from cip_ros.core.controllers import (
     make_controller,
     transferred,
 )
-from cip_ros.core.design import design_sliding_surface
+from cip_ros.core.design import design_sliding_surface, SlidingSurfaceDesign
 from cip_ros.core.errors import ConfigError, DesignError, MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.records import PlantState
@@ -60,6 +60,8 @@ class Setup(NamedTuple):
     design_key: tuple[Any, ...]
     gains: dict[str, list[float]]
     limits: ArmingLimits
+    surface: SlidingSurfaceDesign
+    """The design of the configuration (its LQR gain serves the ILQR): made once."""
 
 
 class ControllerNode(CipNode):
@@ -120,10 +122,10 @@ class ControllerNode(CipNode):
                               f'r = {config.controller.r} with this model.*: {err}') from err
         state = self._last_state if self.law is not None else None
         law = transferred(config.controller.controller_type, config.model, config.controller,
-                          config.dt_s, state, self._last_command)
+                          config.dt_s, state, self._last_command, surface)
         gains = {'gains.k': [float(v) for v in surface.lqr.k],
                  'gains.c': [float(v) for v in surface.c]}
-        return Setup(law, key, gains, limits)
+        return Setup(law, key, gains, limits, surface)
 
     def _apply(self, config: Config, setup: Setup) -> None:
         self.supervisor.set_limits(setup.limits)
@@ -245,10 +247,10 @@ class ControllerNode(CipNode):
                                                       f'{self.fault}')
         ok, message = supervisor.arm(self._last_state, self._state_age_s())
         if ok and not was_armed:
-            config = self.params.config
-            # A fresh integral state, as at start.
+            config, setup = self.params.config, self.params.prepared
+            # A fresh integral state, as at start: the law's design stays.
             self.law = make_controller(config.controller.controller_type, config.model,
-                                       config.controller, config.dt_s)
+                                       config.controller, config.dt_s, setup.surface)
             self.params.prepared = self.params.prepared._replace(law=self.law)
             self.replies.forget()
             self.get_logger().info('armed on request')

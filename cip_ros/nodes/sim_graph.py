@@ -8,7 +8,8 @@ run failed, e.g. a lock-step loop that stalled).
     sim_graph [--record] --ros-args --params-file config/cip_ros.yaml -p recorder.bag_path:=run1
 
 ``--record`` adds the recorder node to the process, and the plant then waits for it
-before the first sample.
+before the first sample. ``--without controller`` (or any loop nodes, comma-separated)
+leaves them out, for stand-ins of one's own in other processes (cip_ros.testing).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from rclpy.task import Future
 
 from cip_ros.graph.description import describe, GraphArguments, NodeLaunch
 from cip_ros.nodes.plant_sim import PlantSim
+from cip_ros.ros.command_line import help_requested
 from cip_ros.ros.spin import spin_nodes, take_flag
 
 DRAIN_S = 0.3
@@ -84,12 +86,33 @@ def plant_finished(nodes: Sequence[Node]) -> Future[bool]:
     return drained
 
 
+def take_without(argv: list[str]) -> tuple[str, ...]:
+    """The nodes of ``--without a,b`` before ``--ros-args`` (removed from ``argv``)."""
+    ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    if '--without' not in argv[:ros_start]:
+        return ()
+    at = argv.index('--without')
+    if at + 1 >= ros_start:
+        raise ValueError('--without needs the loop nodes to leave out, e.g. --without '
+                         'controller')
+    names = tuple(n for n in argv[at + 1].split(',') if n)
+    del argv[at:at + 2]
+    return names
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the composed graph (with ``--record``, and the recorder) until the scenario ends."""
     argv = list(sys.argv if args is None else args)
+    if help_requested(argv, f'usage: sim_graph [-h] [--record] [--ros-args ...]\n\n{__doc__}'):
+        return 0
     record = take_flag(argv, '--record')
-    return spin_nodes(compose(GraphArguments(record=record)), argv, until=plant_finished,
-                      fresh_process=True)
+    try:
+        graph = GraphArguments(record=record, without=take_without(argv))
+        factories = compose(graph)
+    except ValueError as err:
+        print(f'[FATAL] {err}', file=sys.stderr)
+        return 1
+    return spin_nodes(factories, argv, until=plant_finished, fresh_process=True)
 
 
 if __name__ == '__main__':

@@ -18,9 +18,10 @@ import tempfile
 from cip_ros.core.config import NODES, suggestion
 from cip_ros.core.errors import ConfigError
 from cip_ros.core.parameter_files import check_parameter_file
+from cip_ros.graph.topics import NAMESPACE
 from cip_ros.ros.parameters import is_cip_parameter, UNKNOWN_PARAMETERS
 
-DEFAULT_NAMESPACE = '/cip'
+DEFAULT_NAMESPACE = NAMESPACE
 PARAMETER_FILES: list[tuple[str, str]] = []
 """This process's parameter files, (name, what of it the graph's nodes read), in order:
 the recorder writes them into its bag's run description."""
@@ -133,10 +134,26 @@ class CheckedParameterFiles:
                 os.unlink(copy)
 
 
+HELP_FLAGS = ('-h', '--help')
+
+
 def take_flag(argv: list[str], flag: str) -> bool:
     """Whether ``flag`` stands before ``--ros-args`` in ``argv``; it is removed from there."""
     ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
     if flag not in argv[:ros_start]:
         return False
     argv.remove(flag)
+    return True
+
+
+def help_requested(argv: list[str], usage: str) -> bool:
+    """Print ``usage`` and say so when ``-h`` or ``--help`` stands before ``--ros-args``.
+
+    A composed graph's own flags come before ``--ros-args``; rcl ignores what it does not
+    know there, so without this a request for help would start the graph.
+    """
+    ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    if not any(a in HELP_FLAGS for a in argv[1:ros_start]):
+        return False
+    print(usage.rstrip())
     return True

@@ -45,7 +45,7 @@ def argument_table(rig: bool) -> list[tuple[str, str, str]]:
          'config/rig_like.yaml); empty: none'),
         ('ros_args', '', 'more ROS arguments for every node, as on a command line (e.g. '
          '"-p k_sw:=2.0 --log-level debug"); after the files and the arguments above'),
-        ('namespace', '/cip', 'namespace of every node'),
+        ('namespace', DEFAULT_NAMESPACE, 'namespace of every node'),
         ('mode', '', 'lockstep or realtime; empty: the parameters file decides'),
         ('controller_type', '', 'ilqr or smc; empty: the parameters file decides'),
         ('alpha', '', 'reaching-law power of the SMC, 0 < alpha < 1; empty: the file decides'),

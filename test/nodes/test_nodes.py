@@ -320,3 +320,36 @@ def test_a_late_joining_tool_gets_live_data_only() -> None:
     assert early_seen == list(range(1, 14))
     assert seen['volatile'] == [11, 12, 13]   # live data only
     assert seen['transient_local'] == []      # asks for a history nobody keeps: no match
+
+
+def test_the_controller_designs_once_per_configuration(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One design for start, arming and the same configuration set again; one per new one."""
+    from cip_ros.core import controllers, design
+
+    calls: Counter[str] = Counter()
+    real = design.design_ilqr
+
+    def counted(*args: object, **kwargs: object) -> design.IlqrDesign:
+        calls['design_ilqr'] += 1
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+    monkeypatch.setattr(design, 'design_ilqr', counted)
+    monkeypatch.setattr(controllers, 'design_ilqr', counted)
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    nodes: list[Node] = []
+    seen: dict[str, int] = {}
+
+    def change(probe: Probe, n: int, u: float) -> None:
+        controller = nodes[3]
+        if n == 100:
+            seen['armed'] = calls['design_ilqr']
+            q = list(controller.get_parameter('q_diag').value)
+            controller.set_parameters([Parameter('q_diag', value=q)])
+            seen['same'] = calls['design_ilqr']
+            controller.set_parameters([Parameter('q_diag', value=[2 * q[0], *q[1:]])])
+            seen['new'] = calls['design_ilqr']
+
+    code = spin_nodes(compose(GraphArguments(), [lambda: Probe(on_command=change)], nodes),
+                      ['--ros-args', '-p', 'sim.wait_for_subscribers:=2',
+                       '-p', 'sim.duration_s:=0.3'], until=plant_finished)
+    assert code == 0
+    assert seen == {'armed': 1, 'same': 1, 'new': 2}, seen

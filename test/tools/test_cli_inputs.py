@@ -188,6 +188,13 @@ def node_cases(executable: str) -> list[Case]:
             Case(executable, 'empty_list', _node_args(executable, '-p', 'q_diag:=[]'),
                  ('q_diag', 'no value')),
         ]
+    if executable == 'sim_graph':
+        cases += [
+            Case(executable, 'without_a_device', ('--without', 'plant_sim', '--ros-args'),
+                 ('plant_sim', 'only loop nodes')),
+            Case(executable, 'without_nothing', ('--without', '--ros-args'),
+                 ('--without', 'e.g. --without controller')),
+        ]
     if executable in SCENARIO_READERS:
         for case, file, words in (
                 ('scenarios_file_not_utf8', 'not_utf8.yaml', ('not_utf8.yaml', 'not UTF-8')),

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from graph_tools import RETRIES
+from graph_tools import MAX_RETRIES_PER_TEST, RETRIES
 import pytest
 
 from cip_ros.core.config import Config
@@ -59,10 +59,6 @@ def config() -> Config:
 def stabilization() -> Scenario:
     """The paper's stabilisation scenario."""
     return get_scenario('stabilization')
-
-
-MAX_RETRIES_PER_TEST = 1
-"""A test whose graph needed more start-ups than this fails the run."""
 
 
 def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:

@@ -41,13 +41,24 @@ _next_domain = [os.getpid() % 90]
 
 RETRIES: dict[str, list[str]] = {}
 """Start-ups tried again, by the test that needed them: reported by conftest.py."""
+MAX_RETRIES_PER_TEST = 1
+"""A test that needed more retries than this fails the run (conftest.py)."""
+
+
+def _current_test() -> str:
+    return os.environ.get('PYTEST_CURRENT_TEST', 'outside a test').rsplit(' ', 1)[0]
 
 
 def note_retry(reason: str) -> None:
     """Record that the running test starts its graph once more, and why."""
-    test = os.environ.get('PYTEST_CURRENT_TEST', 'outside a test').rsplit(' ', 1)[0]
+    test = _current_test()
     RETRIES.setdefault(test, []).append(reason)
     print(f'\n{test}: {reason}; starting once more', file=sys.stderr)
+
+
+def retries_left() -> int:
+    """How many more retries the running test may note before it fails the run."""
+    return MAX_RETRIES_PER_TEST - len(RETRIES.get(_current_test(), []))
 
 
 @contextlib.contextmanager

@@ -28,6 +28,7 @@ from cip_ros.core.config import (
 )
 from cip_ros.core.controllers import make_controller
 from cip_ros.core.estimation import make_estimator
+from cip_ros.core.model import PendulumCoefficients
 from cip_ros.core.plant import CartPendulumPlant
 from cip_ros.core.records import PlantState
 from cip_ros.core.runner import run_closed_loop, run_stepwise, Trajectory
@@ -147,6 +148,24 @@ def test_the_simulated_rig_applies_the_same_effects_as_the_offline_runner(
     np.testing.assert_array_equal(np.array(truth), ref.true_state)
     np.testing.assert_array_equal(np.array(commands), ref.command_m_s2)
     assert rig.fault is None
+
+
+MOTION_EFFECTS: dict[str, float] = {'coulomb_friction_n_m': 0.001, 'drive_lag_s': 0.005,
+                                    'lost_steps_force_n': 5.0, 'actuation_delay_samples': 2}
+
+
+@pytest.mark.parametrize('name', [None, 'tip_mass_kg', *MOTION_EFFECTS])
+def test_the_plant_is_plain_exactly_when_no_motion_effect_is_on(name: str | None) -> None:
+    """A tip mass only changes the coefficients; every other effect changes the stepping."""
+    values = {'tip_mass_kg': 0.05, **MOTION_EFFECTS}
+    effects = PlantEffects(**({name: values[name]} if name else {}))  # type: ignore[arg-type]
+    initial = PlantState(0.03, -0.2, 0.1, 0.4)
+    plant = CartPendulumPlant(PhysicalParameters(), StepperConfig(), DT, initial, effects)
+    assert plant.plain is (name in (None, 'tip_mass_kg'))
+    assert plant.effects == effects
+    assert plant.state == initial  # before the first sample, on either path
+    assert CartPendulumPlant(PhysicalParameters(), StepperConfig(), DT,
+                             initial).effects == PlantEffects()
 
 
 # --- tip mass --------------------------------------------------------------------------------
@@ -274,6 +293,45 @@ def test_lagged_cart_drives_the_pendulum_as_the_full_model_says() -> None:
     np.testing.assert_allclose(np.array(got), ref, rtol=0.0, atol=2e-8)
 
 
+@pytest.mark.parametrize(('tau', 'substeps'), [(0.0004, 3), (0.001, 1), (0.005, 1)])
+def test_a_lagged_drive_integrates_the_pendulum_in_steps_no_longer_than_the_lag(
+        tau: float, substeps: int) -> None:
+    """ceil(dt / tau) classical RK4 steps a sample, the cart's acceleration (e / tau^2) e^(-t/tau).
+
+    e = x_c - x_m + tau v at the start of each step (x_c' = (x_m - x_c) / tau, the motor at
+    constant v); the pendulum row theta'' = g' sin - b u cos - d' theta' is integrated with u
+    at the step's start, middle and end. The rate stays positive, so no friction logic enters.
+    """
+    p, sc, speed = PhysicalParameters(), StepperConfig(), 0.1  # 8 microsteps a sample
+    c = PendulumCoefficients.from_physical(p)
+    plant = CartPendulumPlant(p, sc, DT, PlantState(0.0, 0.0, 0.3, 2.0),
+                              PlantEffects(drive_lag_s=tau))
+
+    def accel(theta: float, rate: float, u: float) -> float:
+        return (c.gravity_1_s2 * math.sin(theta) - c.input_1_m * u * math.cos(theta)
+                - c.damping_1_s * rate)
+
+    theta, rate, cart_m, motor_m, cart_v = 0.3, 2.0, 0.0, 0.0, 0.0
+    h = DT / substeps
+    for k in range(1, 51):
+        plant.advance(speed * sc.microsteps_per_m, 8 * k)
+        for _ in range(substeps):
+            e = cart_m - motor_m + tau * speed
+            u0, um, u1 = (e / tau**2 * math.exp(-t / tau) for t in (0.0, 0.5 * h, h))
+            a1 = accel(theta, rate, u0)
+            a2 = accel(theta + 0.5 * h * rate, rate + 0.5 * h * a1, um)
+            a3 = accel(theta + 0.5 * h * (rate + 0.5 * h * a1), rate + 0.5 * h * a2, um)
+            a4 = accel(theta + h * (rate + 0.5 * h * a2), rate + h * a3, u1)
+            theta += h / 6.0 * (rate + 2.0 * (rate + 0.5 * h * a1)
+                                + 2.0 * (rate + 0.5 * h * a2) + rate + h * a3)
+            rate += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            decay = math.exp(-h / tau)
+            cart_m, cart_v = motor_m + speed * h - tau * speed + e * decay, speed - e / tau * decay
+            motor_m += speed * h
+        assert rate > 0.0
+        assert plant.state == pytest.approx((cart_m, cart_v, theta, rate), abs=1e-12), k
+
+
 # --- lost steps ------------------------------------------------------------------------------
 def test_a_force_beyond_the_limit_loses_steps_at_the_limits_acceleration() -> None:
     """At rest upright, F = (m_c + m_p - (m_p L)^2 / J) a: the cart gets a = F_max / that."""
@@ -293,6 +351,71 @@ def test_a_force_beyond_the_limit_loses_steps_at_the_limits_acceleration() -> No
                                PlantEffects(lost_steps_force_n=limit))
     gentle.advance(0.005 * sc.microsteps_per_m, 5)  # 5 m/s^2: about 4 N, within the limit
     assert gentle.lost_m == 0.0 and gentle.state.cart_velocity_m_s == pytest.approx(0.005)
+
+
+def _drive_force_terms(p: PhysicalParameters, theta: float, rate: float) -> tuple[float, float]:
+    """F = A a + B on the cart, m_c a plus the force through the pivot.
+
+    The pivot passes m (a + l theta'' cos - l theta'^2 sin), with
+    theta'' = (m g l sin - m l a cos - k_d theta') / J (no pivot friction).
+    """
+    j, ml = p.pivot_inertia_kg_m2, p.pendulum_mass_kg * p.half_length_m
+    free = (ml * p.gravity_m_s2 * math.sin(theta) - p.damping_n_m_s * rate) / j
+    return (p.cart_mass_kg + p.pendulum_mass_kg - ml * ml / j * math.cos(theta) ** 2,
+            ml * (math.cos(theta) * free - rate * rate * math.sin(theta)))
+
+
+@pytest.mark.parametrize('tau', [0.0, 0.005])
+def test_lost_steps_follow_the_force_limit_sample_by_sample(tau: float) -> None:
+    """The motor runs at the issued rate unless the force on the cart would pass the limit.
+
+    Rigid drive: the sample's acceleration is the velocity step over dt. Lagged drive: the
+    cart follows x_c' = (x_m - x_c) / tau, and the limit acts on its acceleration at the
+    start of the sample, (v_m - v_c) / tau. Either way the motor then runs at the fastest
+    velocity the limit allows and the steps it misses are lost; the cart's travel is the
+    issued steps less everything lost. Written out here from those rules.
+    """
+    p, sc, limit = PhysicalParameters(), StepperConfig(), 5.0
+    per_step = 1.0 / sc.microsteps_per_m
+    initial = PlantState(0.02, 0.1, 0.05, 0.2)
+    plant = CartPendulumPlant(p, sc, DT, initial,
+                              PlantEffects(drive_lag_s=tau, lost_steps_force_n=limit))
+    speeds = [0.1] * 5 + [0.3] * 15 + [-0.2] * 25 + [0.0] * 15  # cruise, then beyond the limit
+    exact, motor, cart, lost = 0.0, initial[0], (initial[0], initial[1]), 0.0
+    previous, slipped = initial[1], set()
+    for k, speed in enumerate(speeds):
+        theta, rate = plant.state[2:]
+        exact += speed * sc.microsteps_per_m * DT
+        total = round(exact)
+        plant.advance(speed * sc.microsteps_per_m, total)
+        if tau == 0.0:
+            wanted_v = speed
+            accel = (wanted_v - previous) / DT
+        else:
+            wanted_v = (initial[0] + total * per_step - lost - motor) / DT
+            accel = (wanted_v - cart[1]) / tau
+        a_term, b_term = _drive_force_terms(p, theta, rate)
+        force, v = a_term * accel + b_term, wanted_v
+        if abs(force) > limit:
+            allowed = (math.copysign(limit, force) - b_term) / a_term
+            v = previous + allowed * DT if tau == 0.0 else cart[1] + allowed * tau
+            lost += (wanted_v - v) * DT
+            slipped.add(math.copysign(1.0, wanted_v - v))
+        if tau == 0.0:
+            cart = (initial[0] + total * per_step - lost, v)
+        else:
+            e0 = cart[0] - motor + tau * v
+            decay = math.exp(-DT / tau)
+            cart = (motor + v * DT - tau * v + e0 * decay, v - e0 / tau * decay)
+            motor += v * DT
+        previous = v
+        if tau == 0.0 and k < 5:
+            assert lost == 0.0  # a rigid drive cruising at its initial velocity needs no force
+        assert plant.lost_m == pytest.approx(lost, rel=1e-9, abs=1e-15), k
+        assert plant.state[:2] == pytest.approx(cart, rel=1e-9, abs=1e-12), k
+        assert plant.applied_step_rate_hz == pytest.approx(v * sc.microsteps_per_m, rel=1e-9,
+                                                           abs=1e-6), k
+    assert slipped == {1.0, -1.0}  # steps lost both ways
 
 
 # --- actuation delay -------------------------------------------------------------------------
@@ -315,6 +438,22 @@ def test_a_delay_of_d_samples_shifts_the_applied_motion_by_d_samples(delay: int)
     plain, delayed = runs
     np.testing.assert_array_equal(delayed[delay:], plain[:len(plain) - delay])
     np.testing.assert_array_equal(delayed[:delay + 1], np.tile(plain[0], (delay + 1, 1)))
+
+
+def test_a_delayed_drive_runs_at_the_initial_velocity_until_the_first_command() -> None:
+    """A delay of d samples: d samples of the motor still at v0 (total 0), then the commands."""
+    p, sc, d = PhysicalParameters(), StepperConfig(), 3
+    initial = PlantState(0.05, 0.2, 0.02, -0.1)
+    rates = [16000.0 + 8000.0 * math.sin(0.05 * k) for k in range(40)]
+    totals = [round(sum(rates[:k + 1]) * DT) for k in range(40)]
+    delayed = CartPendulumPlant(p, sc, DT, initial, PlantEffects(actuation_delay_samples=d))
+    plain = CartPendulumPlant(p, sc, DT, initial)
+    held = [(initial.cart_velocity_m_s * sc.microsteps_per_m, 0)] * d
+    for k, (rate, total) in enumerate(zip(rates, totals, strict=True)):
+        delayed.advance(rate, total)
+        plain.advance(*(held + list(zip(rates, totals, strict=True)))[k])
+        assert delayed.state == pytest.approx(plain.state, abs=1e-12), k
+        assert delayed.total_microsteps == total
 
 
 # --- encoder noise and jitter ----------------------------------------------------------------
@@ -365,6 +504,45 @@ def test_noise_is_reproducible_by_seed_and_independent_of_other_effects() -> Non
     np.testing.assert_array_equal(first, again)
     assert np.any(first != other)
     np.testing.assert_array_equal(first, with_jitter)  # still velocities are 0: no shift
+
+
+@pytest.mark.parametrize('cfg', [EncoderConfig(), EncoderConfig(cart_zero_counts=7.0)])
+def test_encoders_read_plainly_unless_noise_or_jitter_is_on(cfg: EncoderConfig) -> None:
+    assert Encoders(cfg).plain is True
+    assert Encoders(cfg, PlantEffects(seed=5)).plain is True
+    for effect in ({'cart_noise_counts': 0.1}, {'pendulum_noise_counts': 0.1},
+                   {'sample_jitter_s': 1e-5}):
+        assert Encoders(cfg, PlantEffects(**effect)).plain is False  # type: ignore[arg-type]
+
+
+def test_noisy_readings_follow_the_documented_draws() -> None:
+    """Reading k uses row k of PCG64(seed)'s standard normals: (jitter, cart, pendulum).
+
+    counts = round((x + x_dot delta) counts/m + n_cart sigma_cart), delta = n_jitter sigma_t
+    clipped to half a sample; the same for the pendulum. 5000 readings cross the block of
+    draws the encoders make at once.
+    """
+    sigma_x, sigma_theta, sigma_t, seed = 0.8, 0.6, 4e-4, 11
+    effects = PlantEffects(cart_noise_counts=sigma_x, pendulum_noise_counts=sigma_theta,
+                           sample_jitter_s=sigma_t, seed=seed)
+    cfg = EncoderConfig()
+    enc = Encoders(cfg, effects, DT)
+    per_m, per_rad = cfg.cart_counts_per_m, cfg.pendulum_counts_per_rev / (2.0 * math.pi)
+    normals = np.random.Generator(np.random.PCG64(seed)).standard_normal((5000, 3))
+    for k, (n_t, n_x, n_theta) in enumerate(normals.tolist()):
+        s = PlantState(0.01 * math.sin(k), 0.3 * math.cos(k), 0.2 * math.sin(0.7 * k),
+                       -1.1 * math.cos(0.3 * k))
+        delta = min(max(n_t * sigma_t, -0.5 * DT), 0.5 * DT)
+        x, theta = s[0] + s[1] * delta, s[2] + s[3] * delta
+        assert enc.read(s) == (math.floor(x * per_m + n_x * sigma_x + 0.5),
+                               math.floor(theta * per_rad + n_theta * sigma_theta + 0.5)), k
+
+
+def test_sampling_jitter_is_clipped_to_half_the_default_sample() -> None:
+    """A cart at 1 m/s through x = 0: a shift of delta reads delta * 80000 counts, at most 40."""
+    enc = Encoders(EncoderConfig(), PlantEffects(sample_jitter_s=0.001))  # std of one sample
+    counts = [enc.read(PlantState(0.0, 1.0, 0.0, 0.0)).cart_counts for _ in range(2000)]
+    assert max(counts) == 40 and min(counts) == -40  # |N| > 0.5 for most draws: clipped
 
 
 def test_bad_effect_values_are_refused_with_the_limit() -> None:

@@ -2,7 +2,9 @@
 
 The reference Kalman filter (test/reference_loop.py) is built from the documented noise
 model with scipy's ``expm`` and ``solve_discrete_are``, not with python-control; every
-``update()`` is checked against the current-estimate recursion written out here.
+``update()`` is checked against the current-estimate recursion written out here. The
+factory, the starts and restarts and the rejected inputs are checked for the documented
+rule and message.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import pytest
 import reference_loop as ref
 
 from cip_ros.core.config import Config, EncoderConfig, EstimatorConfig, PhysicalParameters
+from cip_ros.core.errors import ConfigError, DesignError, MessageError
 from cip_ros.core.estimation import (
     design_kalman,
     DifferenceEstimator,
@@ -38,11 +41,17 @@ CASES = [
 ]
 
 
+DT = 0.001
+
+
+def _rig(p: PhysicalParameters) -> ref.Rig:
+    return ref.Rig(p.gravity_m_s2, p.pendulum_mass_kg, p.half_length_m, p.inertia_kg_m2,
+                   p.damping_n_m_s)
+
+
 def _reference(p: PhysicalParameters, e: EstimatorConfig, enc: EncoderConfig,
                dt: float) -> ref.KalmanReference:
-    rig = ref.Rig(p.gravity_m_s2, p.pendulum_mass_kg, p.half_length_m, p.inertia_kg_m2,
-                  p.damping_n_m_s)
-    return ref.kalman(rig, dt, e.cart_accel_noise_m_s2, e.pendulum_accel_noise_rad_s2,
+    return ref.kalman(_rig(p), dt, e.cart_accel_noise_m_s2, e.pendulum_accel_noise_rad_s2,
                       enc.cart_counts_per_m, enc.pendulum_counts_per_rev)
 
 
@@ -141,3 +150,99 @@ def test_a_hanging_pendulum_across_the_wrap_reads_hanging_not_upright(kind: str)
                                                            config.stepper.max_acceleration_m_s2))
     ok, message = supervisor.arm(state, 0.0)
     assert not ok and 'not upright' in message, message
+
+
+@pytest.mark.parametrize('estimator', ['kalman', 'difference'])
+@pytest.mark.parametrize(('measured', 'accel', 'shown'), [
+    ((math.nan, 0.0), 0.0, r'\(nan, 0\.0\), 0\.0'),
+    ((0.0, math.inf), 0.0, r'\(0\.0, inf\), 0\.0'),
+    ((0.0, 0.0), -math.inf, r'\(0\.0, 0\.0\), -inf'),
+])
+def test_estimators_reject_a_non_finite_input_and_name_it(
+        estimator: str, measured: tuple[float, float], accel: float, shown: str) -> None:
+    tuning = dataclasses.replace(EstimatorConfig(), estimator_type=estimator)
+    est = make_estimator(PhysicalParameters(), tuning, EncoderConfig(), DT)
+    est.update(JointPositions(0.01, 0.02), 0.0)
+    with pytest.raises(MessageError, match=f'estimator input {shown} is not finite'):
+        est.update(JointPositions(*measured), accel)
+
+
+def test_a_zero_sample_time_is_rejected_by_the_estimators() -> None:
+    match = r'sample time dt = 0\.0 s must be > 0'
+    with pytest.raises(ConfigError, match=match):
+        design_kalman(PhysicalParameters(), EstimatorConfig(), EncoderConfig(), 0.0)
+    with pytest.raises(ConfigError, match=match):
+        DifferenceEstimator(EstimatorConfig(), 0.0)
+
+
+def test_kalman_design_holds_the_documented_matrices() -> None:
+    """b_d is (4, 1), C picks x and theta, L = A_d M is the predictor form of the filter."""
+    p, e, enc = PhysicalParameters(), EstimatorConfig(), EncoderConfig()
+    design = design_kalman(p, e, enc, DT)
+    expected = ref.kalman(_rig(p), DT, e.cart_accel_noise_m_s2, e.pendulum_accel_noise_rad_s2,
+                          enc.cart_counts_per_m, enc.pendulum_counts_per_rev)
+    assert design.b_d.shape == (4, 1)
+    np.testing.assert_allclose(design.b_d[:, 0], expected.b_d, rtol=1e-12, atol=1e-18)
+    np.testing.assert_array_equal(design.c, [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    assert design.predictor_gain.shape == (4, 2)
+    np.testing.assert_allclose(design.predictor_gain, expected.a_d @ expected.gain, rtol=1e-7,
+                               atol=1e-12)
+
+
+def test_a_kalman_filter_without_cart_process_noise_cannot_be_designed() -> None:
+    """Q = 0 on the cart's double integrator: the Riccati equation has no finite solution."""
+    tuning = dataclasses.replace(EstimatorConfig(), cart_accel_noise_m_s2=0.0)
+    with pytest.raises(DesignError) as caught:
+        design_kalman(PhysicalParameters(), tuning, EncoderConfig(), DT)
+    reason = ' '.join(str(caught.value.__cause__).split())
+    assert reason and str(caught.value) == f'Kalman design failed: {reason}'
+
+
+def test_make_estimator_builds_the_configured_estimator() -> None:
+    """'difference' gives the first-order lag of its cutoff: v_1 = (1 - e^(-2 pi f dt)) s."""
+    p, enc = PhysicalParameters(), EncoderConfig()
+    kalman = make_estimator(p, EstimatorConfig(), enc, DT)
+    assert isinstance(kalman, KalmanEstimator)
+    cutoff, dt, slope = 12.0, 0.002, 0.3
+    tuning = dataclasses.replace(EstimatorConfig(), estimator_type='difference',
+                                 difference_cutoff_hz=cutoff)
+    diff = make_estimator(p, tuning, enc, dt)
+    assert isinstance(diff, DifferenceEstimator)
+    diff.update(JointPositions(0.0, 0.0), 0.0)
+    out = diff.update(JointPositions(slope * dt, 0.0), 0.0)
+    assert out.cart_velocity_m_s == pytest.approx(
+        slope * (1.0 - math.exp(-2.0 * math.pi * cutoff * dt)), rel=1e-12)
+    bad = dataclasses.replace(EstimatorConfig(), estimator_type='luenberger')
+    with pytest.raises(ConfigError, match="estimator.estimator_type = 'luenberger' is not one "
+                                          'of kalman, difference'):
+        make_estimator(p, bad, enc, DT)
+
+
+def test_difference_estimator_starts_and_restarts_at_the_measured_positions() -> None:
+    est = DifferenceEstimator(EstimatorConfig(), DT)
+    assert tuple(est.update(JointPositions(0.12, -0.04), 0.0)) == (0.12, 0.0, -0.04, 0.0)
+    est.update(JointPositions(0.13, -0.03), 0.0)
+    est.reset()
+    assert tuple(est.update(JointPositions(-0.2, 0.05), 0.0)) == (-0.2, 0.0, 0.05, 0.0)
+
+
+def test_kalman_filter_at_rest_at_zero_stays_exactly_at_zero() -> None:
+    """Zero state, zero input and zero innovations are a fixed point of the recursion."""
+    est = KalmanEstimator(PhysicalParameters(), EstimatorConfig(), EncoderConfig(), DT)
+    for _ in range(20):
+        assert tuple(est.update(JointPositions(0.0, 0.0), 0.0)) == (0.0, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize('moving', ['cart', 'pendulum'])
+def test_kalman_filter_keeps_the_cart_and_the_pendulum_apart(moving: str) -> None:
+    """With u = 0, a part at rest at 0 is not excited by the other one.
+
+    The model, the noise and the measurements are decoupled, so the gain's cross terms are
+    zero in exact arithmetic; the solver leaves them below 1e-10 of the direct terms.
+    """
+    est = KalmanEstimator(PhysicalParameters(), EstimatorConfig(), EncoderConfig(), DT)
+    for k in range(200):
+        y = 0.2 * math.sin(0.05 * k)
+        out = est.update(JointPositions(*((y, 0.0) if moving == 'cart' else (0.0, y))), 0.0)
+        still = out[2:] if moving == 'cart' else out[:2]
+        assert max(abs(v) for v in still) < 1e-10 * max(1.0, abs(y))

@@ -1,9 +1,15 @@
-"""Metrics, estimators and the closed loop."""
+"""The offline closed loop: against an independent loop, the fused loop against the stages.
+
+``run_closed_loop`` balances the pendulum with the indices of test/reference_loop.py, and
+its fused loop (``_fused_loop``, the unit of sweeps and calibration) gives the floats of
+``run_stepwise``, which calls the stage objects one after another as the node graph does,
+on every scenario and with the stepper's limits clipping; ``simulate`` prints the same.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import math
 import subprocess
 import sys
 
@@ -11,51 +17,19 @@ import numpy as np
 import pytest
 import reference_loop as ref
 
-from cip_ros.core.config import Config
-from cip_ros.core.errors import ConfigError
-from cip_ros.core.metrics import compute_metrics, settling_time
-from cip_ros.core.runner import run_closed_loop, with_controller
-from cip_ros.core.scenarios import Scenario
+from cip_ros.core.config import Config, from_flat
+from cip_ros.core.runner import run_closed_loop, run_stepwise, Trajectory, with_controller
+from cip_ros.core.scenarios import load_scenarios, Scenario
 
-
-def test_metrics_on_closed_form_integrals() -> None:
-    t = np.linspace(0.0, math.pi, 100001)
-    m = compute_metrics(t, np.sin(t), -0.5 * np.ones_like(t), 2 * np.cos(t))
-    assert m.iae_x == pytest.approx(2.0, rel=1e-8)           # int |sin| over [0, pi]
-    assert m.iae_theta == pytest.approx(0.5 * math.pi, rel=1e-12)
-    assert m.iac == pytest.approx(4.0, rel=1e-8)             # int |2 cos| over [0, pi]
-    assert m.peak_cart_m == pytest.approx(1.0, rel=1e-9)
-    w = compute_metrics(t, np.sin(t), np.zeros_like(t), np.zeros_like(t), start_s=0.0,
-                        end_s=math.pi / 2)
-    assert w.iae_x == pytest.approx(1.0, rel=1e-6)
-
-
-def test_settling_time_is_exact_to_the_sample() -> None:
-    t = np.arange(10000) * 0.001
-    e = 0.1 * np.exp(-t)
-    # |e| <= 0.005 from t = ln(20) = 2.99573 s on: the first sample inside is t[2996].
-    last_outside = int(np.flatnonzero(np.abs(e) > 0.005)[-1])
-    assert last_outside == 2995 and t[2995] < math.log(20.0) <= t[2996]
-    assert settling_time(t, e, 0.005) == t[2996]
-    # A single late excursion moves it to the sample after that excursion.
-    e2 = e.copy()
-    e2[7000] = -0.0051
-    assert settling_time(t, e2, 0.005) == t[7001]
-    # From a later start the time counts from t[0] of the window.
-    assert settling_time(t[1000:], e[1000:], 0.005) == t[2996] - t[1000]
-    assert settling_time(t, np.ones_like(t), 0.5) == math.inf
-    assert settling_time(t, np.zeros_like(t), 0.5) == 0.0
-    assert settling_time(t, np.r_[np.zeros(9999), 1.0], 0.5) == math.inf
-
-
-def test_metrics_reject_bad_signals() -> None:
-    t = np.arange(5.0)
-    with pytest.raises(ConfigError, match='as long as t'):
-        compute_metrics(t, np.zeros(4), np.zeros(5), np.zeros(5))
-    with pytest.raises(ConfigError, match='non-finite'):
-        compute_metrics(t, np.array([0, 1, np.nan, 0, 0]), np.zeros(5), np.zeros(5))
-    with pytest.raises(ConfigError, match='at least 2'):
-        compute_metrics(t, np.zeros(5), np.zeros(5), np.zeros(5), start_s=10.0)
+SCENARIOS = load_scenarios()
+LIMITS = {
+    'paper': {},
+    # Below what the paper's first second asks (|u| to 4.1 m/s^2, |x_dot| to 0.41 m/s):
+    # the acceleration clips for 49 (ILQR) and 93 (SMC) samples, the rate for 380 to 560,
+    # and both controllers still balance.
+    'binding': {'stepper.max_acceleration_m_s2': 2.6, 'stepper.max_velocity_m_s': 0.38},
+}
+CASES = [('encoders', 'paper'), ('ideal', 'paper'), ('encoders', 'binding')]
 
 
 @pytest.mark.parametrize('controller', ['ilqr', 'smc'])
@@ -116,3 +90,47 @@ def test_simulate_reports_bad_arguments() -> None:
     out = subprocess.run([sys.executable, '-m', 'cip_ros.tools.simulate', 'nosuch'],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "scenario 'nosuch' is not defined" in out.stderr
+
+
+def _window_s(scenario: Scenario) -> float:
+    """The scenario's duration, cut 2 s after its last disturbance segment starts.
+
+    Every segment then acts within the window (the paper's disturbance run: 72 of its
+    100 s); a scenario without a disturbance runs 3 s, past the clipped first second.
+    """
+    starts = [segment.start_s for segment in scenario.disturbance.segments]
+    return min(scenario.duration_s, max(starts) + 2.0) if starts else 3.0
+
+
+@pytest.mark.parametrize(('sensors', 'limits'), CASES, ids=['-'.join(c) for c in CASES])
+@pytest.mark.parametrize('controller', ['ilqr', 'smc'])
+@pytest.mark.parametrize('name', list(SCENARIOS))
+def test_the_fused_loop_gives_the_stage_objects_floats_on_every_scenario(
+        name: str, controller: str, sensors: str, limits: str) -> None:
+    """Every recorded signal of the fused loop equals the stage objects', to the last bit.
+
+    The matched disturbance d_m is added before the stepper's limits, and with the
+    'binding' limits the acceleration and the rate clip: a fused loop that drops d_m, or
+    the clip of u + d_m to the acceleration limit, or the rate limit, differs in the first
+    sample it acts on (and the disturbed runs drift apart by centimetres in 40 s).
+    """
+    scenario = SCENARIOS[name]
+    config = from_flat({'controller_type': controller, **LIMITS[limits]}, Config())
+    window = _window_s(scenario)
+    fused = run_closed_loop(config, scenario, sensors=sensors, duration_s=window)
+    stages = run_stepwise(config, scenario, sensors=sensors, duration_s=window)
+    # What the comparison must see, so that it cannot pass on a run without it.
+    assert stages.fell_at_s is None and len(stages.time_s) == round(window * 1000) + 1
+    for segment in scenario.disturbance.segments:
+        acting = (stages.time_s >= segment.start_s) & (stages.time_s < segment.end_s)
+        assert np.count_nonzero(stages.disturbance_m_s2[acting]) > 1000, segment
+    if limits == 'binding':
+        assert np.any(stages.accel_limited) and np.any(stages.rate_limited)
+    assert fused.fell_at_s == stages.fell_at_s
+    for field in dataclasses.fields(Trajectory):
+        got, want = getattr(fused, field.name), getattr(stages, field.name)
+        if isinstance(want, np.ndarray):
+            assert got.shape == want.shape, field.name
+            np.testing.assert_array_equal(got, want, err_msg=field.name, strict=True)
+        else:
+            assert got == want, field.name

@@ -14,7 +14,7 @@ from cip_ros.core.config import EncoderConfig, PhysicalParameters, StepperConfig
 from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.model import pendulum_energy_j
 from cip_ros.core.plant import CartPendulumPlant
-from cip_ros.core.records import PlantState
+from cip_ros.core.records import EncoderCounts, PlantState
 from cip_ros.core.sensors import Encoders
 from cip_ros.core.stepper import StepperDriver
 
@@ -149,6 +149,45 @@ def test_encoder_quantisation() -> None:
     assert enc.read(PlantState(0.6 / 80000, 0.0, 0.0, 0.0)).cart_counts == 1
 
 
+@pytest.mark.parametrize(('counts', 'shown'), [
+    ((math.nan, 0), r'\(nan, 0\)'), ((0, math.nan), r'\(0, nan\)'), ((0, math.inf), r'\(0, inf\)'),
+])
+def test_non_finite_counts_are_rejected_and_named(counts: tuple[float, float],
+                                                  shown: str) -> None:
+    enc = Encoders(EncoderConfig())
+    with pytest.raises(MessageError, match=f'encoder counts {shown} are not finite'):
+        enc.to_positions(EncoderCounts(*counts))  # type: ignore[arg-type]
+
+
+def _calibrated(cart: int, pendulum: int, cfg: EncoderConfig) -> tuple[float, float]:
+    """EncoderConfig's formula, the angle wrapped with a modulo into [-pi, pi)."""
+    x = cfg.cart_sign * (cart - cfg.cart_zero_counts) / cfg.cart_counts_per_m
+    theta = cfg.pendulum_sign * (pendulum - cfg.pendulum_upright_counts) * 2.0 * math.pi \
+        / cfg.pendulum_counts_per_rev
+    return x, (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@pytest.mark.parametrize('cfg', [
+    EncoderConfig(cart_zero_counts=1234.0, cart_sign=-1.0, pendulum_upright_counts=512.0,
+                  pendulum_sign=-1.0),
+    EncoderConfig(cart_zero_counts=-40000.0, pendulum_upright_counts=-300.0),
+    EncoderConfig(pendulum_counts_per_rev=4096.0, pendulum_upright_counts=2048.0),
+])
+def test_calibrated_positions_follow_the_documented_formula(cfg: EncoderConfig) -> None:
+    enc = Encoders(cfg)
+    rng = np.random.default_rng(3)
+    half_rev = cfg.pendulum_counts_per_rev / 2
+    for cart, pendulum in rng.integers(-200000, 200000, size=(300, 2)):
+        if (pendulum - cfg.pendulum_upright_counts) % half_rev == 0:
+            continue  # exactly half a revolution: the ends of the interval, checked apart
+        got = enc.to_positions(EncoderCounts(int(cart), int(pendulum)))
+        x, theta = _calibrated(int(cart), int(pendulum), cfg)
+        assert got.cart_position_m == pytest.approx(x, rel=1e-12, abs=1e-15)
+        assert got.pendulum_angle_rad == pytest.approx(theta, rel=1e-9, abs=1e-9)
+        assert -math.pi <= got.pendulum_angle_rad <= math.pi
+
+
+
 def test_stepper_limits_are_enforced_and_reported() -> None:
     cfg = StepperConfig(max_velocity_m_s=0.5, max_acceleration_m_s2=10.0)
     drv = StepperDriver(cfg, DT)
@@ -188,6 +227,50 @@ def test_stepper_stop_ramps_at_the_acceleration_limit() -> None:
         assert abs(out.applied_acceleration_m_s2) <= 10.0 + 1e-9
         n += 1
     assert n == 50
+
+
+def test_a_new_stepper_driver_has_issued_nothing_and_keeps_its_limits() -> None:
+    cfg = StepperConfig(max_velocity_m_s=0.7, max_acceleration_m_s2=12.0)
+    drv = StepperDriver(cfg, DT)
+    assert drv.total_microsteps == 0 and drv.velocity_m_s == 0.0
+    assert drv.config is cfg  # the driver node reports its limits from here
+    with pytest.raises(ConfigError, match=r'sample time dt = 0\.0 s must be > 0'):
+        StepperDriver(cfg, 0.0)
+
+
+def test_without_a_disturbance_the_command_is_applied_as_given() -> None:
+    drv = StepperDriver(StepperConfig(), DT)
+    out = drv.command(1.5)
+    assert out.applied_acceleration_m_s2 == pytest.approx(1.5, abs=1e-9)
+    assert drv.velocity_m_s == pytest.approx(1.5 * DT, rel=1e-12)
+    assert not out.acceleration_limited and not out.rate_limited
+    with pytest.raises(MessageError, match=r'commanded acceleration nan m/s\^2 is not finite'):
+        drv.command(math.nan)
+
+
+def test_the_velocity_limit_holds_backwards_too() -> None:
+    cfg = StepperConfig(max_velocity_m_s=0.5, max_acceleration_m_s2=10.0)
+    drv = StepperDriver(cfg, DT)
+    for _ in range(49):
+        out = drv.command(-10.0)
+        assert not out.rate_limited
+    assert drv.velocity_m_s == pytest.approx(-0.49, abs=1e-12)
+    drv.command(-10.0)  # at -v_max, to rounding
+    out = drv.command(-10.0)
+    assert out.rate_limited and not out.acceleration_limited
+    assert drv.velocity_m_s == -0.5
+    assert out.step_rate_hz == pytest.approx(-0.5 * cfg.microsteps_per_m)
+    assert out.applied_acceleration_m_s2 == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_stop_ramp_reports_no_limit_acting() -> None:
+    drv = StepperDriver(StepperConfig(), DT)
+    for _ in range(10):
+        drv.command(20.0)
+    out = drv.stop()
+    assert out.applied_acceleration_m_s2 == pytest.approx(-20.0, abs=1e-9)
+    assert out.acceleration_limited is False and out.rate_limited is False
+
 
 
 def test_matched_disturbance_is_added_before_the_limits() -> None:

@@ -21,7 +21,7 @@ import subprocess
 import sys
 import time
 
-from graph_tools import note_retry
+from graph_tools import note_retry, retries_left
 import pytest
 
 from cip_ros.core.config import Config
@@ -422,6 +422,11 @@ def test_other_version_device() -> None:
 
 STARTUP_S = 120.0  # importing numpy/scipy/control on a loaded 2-core machine
 WAIT_S = 10.0
+ARM_STATE_WITHIN_US = 10_000
+"""An ARM names a STATE the host holds at most this long after the device sent it: the
+device accepts one up to p.ARM_MAX_AGE_US (50 ms) old when the ARM arrives."""
+CLOCK_STATES = 20
+"""STATEs seen before the host trusts its estimate of the link's latency."""
 
 
 @pytest.fixture(scope='module')
@@ -457,6 +462,9 @@ class Host:
         self.events: list[LinkEvent] = []
         self.replies: list[p.Message] = []
         self.answered: dict[int, int] = {}  # COMMAND seq -> t_us of the STATE it answered
+        self.device_us = Unwrapper()  # the STATEs' t_us
+        self.states_seen = 0
+        self.least_lag_us = math.inf  # rx - t_us of the promptest STATE: the link's latency
 
     def close(self) -> None:
         self.link.close()
@@ -471,6 +479,9 @@ class Host:
             return None
         if isinstance(message, p.State):
             self.state, self.state_rx_ns = message, rx_ns
+            self.states_seen += 1
+            lag_us = rx_ns // 1000 - self.device_us.update(message.t_us)
+            self.least_lag_us = min(self.least_lag_us, lag_us)
         else:
             self.replies.append(message)
         return message
@@ -503,13 +514,46 @@ class Host:
                                          mode))
         assert isinstance(reply, p.Ack), reply
 
+    def state_age_us(self, state: p.State) -> float:
+        """How long ago the device sent ``state``, on the device's clock, as of now.
+
+        Device and host read the machine's monotonic clock, so a STATE's rx - t_us is the
+        link's latency plus the time the STATE waited (the device late, the pty or the
+        reader behind); the least one seen is the latency alone.
+        """
+        now_us = time.monotonic_ns() // 1000
+        return now_us - self.least_lag_us - self.device_us.nearest(state.t_us)
+
+    def young_state(self) -> p.State:
+        """The next STATE at most ARM_STATE_WITHIN_US old, the link's latency known."""
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            state = self.next_state()
+            if self.states_seen >= CLOCK_STATES and \
+                    self.state_age_us(state) <= ARM_STATE_WITHIN_US:
+                return state
+        raise AssertionError(f'no STATE younger than {ARM_STATE_WITHIN_US} us in {WAIT_S} s')
+
+    def retry(self, reason: str) -> None:
+        """Try once more, noted with ``reason`` (graph_tools.note_retry), if the test may."""
+        assert retries_left() > 0, f'{reason}, and this test has no retry left'
+        note_retry(reason)
+
     def arm(self) -> p.Ack:
-        for _ in range(20):  # a loaded machine may answer a STATE too late: retry
-            reply = self.request(p.Arm(0, self.fresh_state().t_us))
+        """ARM naming a young STATE (young_state), so that it arrives in time.
+
+        Only an ARM held up on its way (this process or the device not running for tens
+        of milliseconds) is refused as stale; it is sent once more through the retry
+        accounting, as often as the test may retry.
+        """
+        while True:
+            reply = self.request(p.Arm(0, self.young_state().t_us))
             if isinstance(reply, p.Ack):
                 return reply
             assert isinstance(reply, p.Nak) and reply.reason == NakReason.STALE_STATE, reply
-        raise AssertionError('ARM refused 20 times as stale')
+            age = reply.detail - (1 << 32) if reply.detail >= 1 << 31 else reply.detail
+            self.retry(f'ARM refused: the STATE it named was {age} us old at its arrival '
+                       f'(at most {p.ARM_MAX_AGE_US} us)')
 
     def drive(self, rate: Callable[[p.State], int], until: Callable[[p.State], bool],
               timeout_us: int = 100_000, limit_s: float = 20.0,
@@ -517,8 +561,8 @@ class Host:
         """Answer every STATE with a COMMAND until ``until`` holds.
 
         ``rearm_after_a_pause``: when the device timed out because this process did not
-        run for ``timeout_us`` (the machine is shared), arm it again, once, and say so
-        (graph_tools.note_retry); for tests whose subject is not the timeout.
+        run for ``timeout_us`` (the machine is shared), arm it again, once, as a retry of
+        the test (``retry``); for tests whose subject is not the timeout.
         """
         states: list[p.State] = []
         deadline = time.monotonic() + limit_s
@@ -531,7 +575,7 @@ class Host:
                 return states
             if rearm_after_a_pause and message.mode == DeviceMode.DISARMED and \
                     message.faults & Fault.COMMAND_TIMEOUT and message.rate_millisteps_s == 0:
-                note_retry(f'the device timed out after a pause of this host (rx errors '
+                self.retry(f'the device timed out after a pause of this host (rx errors '
                            f'{message.rx_errors}): armed again')
                 rearm_after_a_pause = False
                 self.arm()
@@ -755,10 +799,12 @@ def test_other_protocol_version_is_reported(
     host = Host(path)
     try:
         deadline = time.monotonic() + WAIT_S
-        while not host.events and time.monotonic() < deadline:
+        while not any(e.kind == 'version' for e in host.events) and \
+                time.monotonic() < deadline:
             assert host.poll() is None  # nothing decodes
-        assert host.events[0].kind == 'version'
-        assert 'protocol version 2' in host.events[0].detail
+        version = [e for e in host.events if e.kind == 'version']
+        assert version, host.events
+        assert 'protocol version 2' in version[0].detail
         assert host.link.counters().version_errors > 0
     finally:
         host.close()

@@ -40,8 +40,11 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>
   <exec_depend>python-cobs-pip</exec_depend>
+  <!-- cip_ros.testing: the pytest plugin other packages' tests use (docs/testing.md) -->
+  <exec_depend>python3-pytest</exec_depend>
 
-  <test_depend>python3-pytest</test_depend>
+  <!-- test/examples/test_launch_own_controller.py -->
+  <test_depend>launch_testing</test_depend>
   <test_depend>python3-crcmod</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>
   <test_depend>python3-ruff-pip</test_depend>

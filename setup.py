@@ -46,5 +46,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [f'{name} = cip_ros.tools.programs:{name}' for name in EXECUTABLES],
+        # The fixtures of cip_ros.testing for any package's tests (docs/testing.md).
+        'pytest11': ['cip_ros = cip_ros.testing.plugin'],
     },
 )

@@ -31,6 +31,7 @@ TIERS = {
     'nodes/test_safety_graph.py': 'realtime', 'nodes/test_rig_graph.py': 'realtime',
     'nodes/test_rig_lifecycle.py': 'realtime', 'firmware': 'realtime',
     'tools/test_cli_inputs.py': 'slow', 'tools/test_experiment.py': 'slow',
+    'examples': 'graph', 'testing': 'graph',
 }
 """Tier by folder, or by file where a folder holds more than one."""
 

@@ -8,12 +8,10 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 import contextlib
-import fcntl
 import os
 from pathlib import Path
 import subprocess
 import sys
-import tempfile
 import time
 from typing import Any
 
@@ -33,6 +31,7 @@ from std_srvs.srv import Trigger
 from cip_ros.core.errors import MessageError
 from cip_ros.core.health import HealthReport
 from cip_ros.ros.conversions import AccelIn, msg_to_health, ns_to_stamp, StateIn, StepperIn
+from cip_ros.ros.domains import reserve_domain
 from cip_ros.ros.qos import RECORDER_QOS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,40 +69,6 @@ def ros_context(domain_id: int) -> Iterator[Context]:
         yield context
     finally:
         rclpy.try_shutdown(context=context)
-
-
-_DOMAIN_LOCKS = Path(tempfile.gettempdir()) / 'cip_ros_domains'
-_held: dict[int, Any] = {}
-"""The domains this process holds, with their open lock files (released when it ends)."""
-
-
-def reserve_domain(first: int, count: int, start: int) -> int:
-    """A ROS_DOMAIN_ID in ``first`` .. ``first + count - 1`` that no other process holds.
-
-    Each domain is held with an advisory lock on a file of its own for the life of this
-    process, so test runs (or other suites using this helper) on one machine never share
-    a domain: a lock-step graph on a shared domain takes the other's samples, and the
-    loop nodes stop, two publishers on each of their inputs. A domain not yet used by this
-    process comes first; when none is left, this process's own are used again in turn.
-    """
-    _DOMAIN_LOCKS.mkdir(exist_ok=True)
-    candidates = [first + (start + i) % count for i in range(count)]
-    for domain in candidates:
-        if domain in _held:
-            continue
-        handle = (_DOMAIN_LOCKS / f'{domain}.lock').open('a')
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        _held[domain] = handle
-        return domain
-    mine = [d for d in candidates if d in _held]
-    if mine:
-        return mine[0]
-    raise RuntimeError(f'every ROS_DOMAIN_ID in {first}..{first + count - 1} is held by '
-                       f'another process (locks in {_DOMAIN_LOCKS})')
 
 
 def fresh_domain_id() -> int:

@@ -5,6 +5,9 @@
   (imported in a fresh interpreter: no module of them may pull it in), and none of them
   imports cip_ros.ros, cip_ros.nodes or cip_ros.tools: the layers above import them;
 - ros/ (what adapts rclpy) never imports nodes/ or tools/;
+- testing/ (the pytest plugin for other packages' tests) is the top layer: no other part
+  of the package imports it, and loading the plugin (pytest does in every test run of an
+  environment cip_ros is installed in) imports neither rclpy nor the analysis;
 - nodes/ holds one file per node and the two composed graphs, nothing else;
 - every executable's ``main`` is in tools/ or in its node's file;
 - a node file adapts messages and timers to core objects: at most 300 lines;
@@ -77,6 +80,21 @@ def test_the_ros_free_packages_import_nothing_above_them() -> None:
 
 def test_the_ros_adapters_import_no_node_and_no_tool() -> None:
     assert not _offenders(('ros',), ('cip_ros.nodes', 'cip_ros.tools'))
+
+
+def test_nothing_in_the_package_imports_its_testing_helpers() -> None:
+    others = tuple(p.name for p in PACKAGE.iterdir() if p.is_dir() and p.name != 'testing'
+                   and (p / '__init__.py').is_file())
+    assert not _offenders(others, ('cip_ros.testing',))
+
+
+def test_the_pytest_plugin_loads_without_ros_and_analysis() -> None:
+    code = ('import sys, cip_ros.testing.plugin\n'
+            'heavy = sorted(n for n in sys.modules if n.split(".")[0] in ("rclpy", "numpy")\n'
+            '               or n.startswith(("cip_ros.analysis", "cip_ros.testing.graph_run")))\n'
+            'assert not heavy, heavy')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
 
 
 def test_the_top_level_holds_packages_only() -> None:

@@ -51,6 +51,7 @@ MODULE_KEYS: dict[str, tuple[str, str]] = {
     'mcap_ros2': ('mcap-ros2-support', PYTHON_YAML),  # pip mcap-ros2-support
     'cobs': ('python-cobs-pip', PYTHON_YAML),  # pip cobs
     'crcmod': ('python3-crcmod', PYTHON_YAML),  # apt python3-crcmod (the tests' CRC)
+    'pytest': ('python3-pytest', PYTHON_YAML),  # apt python3-pytest (cip_ros.testing's plugin)
     # No key of their own; installed as requirements of the distribution named in REQUIRED_BY.
     'mcap': ('mcap-ros2-support', PYTHON_YAML),
     'zstandard': ('mcap-ros2-support', PYTHON_YAML),  # through mcap
@@ -87,7 +88,8 @@ AWAITING_USER: dict[str, str] = {}
 """Exec dependencies declared for a node that is not in the tree yet (key: what for)."""
 
 TEST_KEYS = {
-    'python3-pytest': ('pytest.ini', '[pytest]'),
+    'launch_testing': ('test/examples/test_launch_own_controller.py',
+                       "'launch_testing', reason="),
     'python3-pytest-timeout': ('pytest.ini', 'timeout ='),
     'python3-crcmod': ('test/device/test_codec.py', 'import crcmod'),
     'python3-ruff-pip': ('test/house/test_lint.py', "'ruff'"),
@@ -97,9 +99,10 @@ TEST_KEYS = {
     'ament_package': ('package.xml', '<build_type>ament_python</build_type>'),
     'python3-catkin-pkg-modules': ('test/house/test_package.py', 'from catkin_pkg'),
 }
-"""Test dependencies (rosdep/python.yaml, ament_package in kilted/distribution.yaml) and
-the file and text that show the suite uses each: mypy --strict needs the yaml stubs,
-colcon-ros builds ament_python packages with ament_package."""
+"""Test dependencies (rosdep/python.yaml; ament_package and launch_testing in
+kilted/distribution.yaml) and the file and text that show the suite uses each: mypy
+--strict needs the yaml stubs, colcon-ros builds ament_python packages with ament_package.
+pytest is an exec dependency: the plugin of cip_ros.testing imports it."""
 
 ANALYZED_NODES = {
     'encoder_driver': 'Loop', 'state_estimator': 'Loop', 'controller': 'Loop',
@@ -216,7 +219,7 @@ def test_a_module_without_its_own_key_comes_with_a_keyed_distribution(module: st
 
 def test_every_import_of_the_tests_has_a_key_in_package_xml() -> None:
     declared = set(_depends('exec_depend')) | set(_depends('test_depend'))
-    test_keys = {'pytest': 'python3-pytest', 'catkin_pkg': 'python3-catkin-pkg-modules'}
+    test_keys = {'catkin_pkg': 'python3-catkin-pkg-modules', 'launch_testing': 'launch_testing'}
     missing = {}
     for module, files in TEST_THIRD_PARTY.items():
         key = test_keys.get(module) or MODULE_KEYS.get(module, ('', ''))[0]

@@ -1,12 +1,14 @@
-"""The sweep engine: one offline run per spec, on every local core or on a Dask cluster.
+"""The sweep engine: a function mapped over items, on every local core or on a Dask cluster.
 
 A :class:`RunSpec` is everything one run needs (base configuration, flat parameter
-overrides, scenario, initial state, sensors, duration); :func:`run_one` runs it and returns
-its indices as a flat row. :class:`Engine` maps specs to rows in order: in this process
-(one worker), on a process pool of every core, or on a Dask distributed cluster
-(``scheduler``). The runs are deterministic, so the three give the same rows.
+overrides, scenario, initial state, sensors, duration, labels); :func:`run_one` runs it
+offline and returns its indices as a flat row. :class:`Engine` maps a picklable function
+over items in order (``map``: :func:`run_one` over specs; ``run``: any function, such as a
+recorded graph run of a layer above): in this process (one worker), on a process pool of
+every core, or on a Dask distributed cluster (``scheduler``). The runs are deterministic,
+so the three give the same results.
 
-Each process of the pool runs one run at a time on one core: it starts as a fresh
+Each process of the pool runs one item at a time on one core: it starts as a fresh
 interpreter (``spawn``) with :data:`WORKER_ENVIRON` in its environment, so that the
 OpenBLAS libraries bundled with numpy and scipy keep to one thread there.
 """
@@ -21,7 +23,7 @@ import multiprocessing
 import os
 import sys
 import time
-from typing import Any
+from typing import Any, TypeVar
 
 from cip_ros.core.config import ALL_SPECS, Config, from_flat, to_flat
 from cip_ros.core.environ import set_for
@@ -43,6 +45,8 @@ without one); balanced: 1.0 if the run neither fell nor failed; error: '' or why
 """
 Row = dict[str, Any]
 Progress = Callable[[int, int], None]
+Item = TypeVar('Item')
+Result = TypeVar('Result')
 WORKER_ENVIRON = {'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1', 'MKL_NUM_THREADS': '1'}
 """Environment the pool's processes start with: one BLAS (and OpenMP) thread each.
 
@@ -58,10 +62,11 @@ Dask's nanny sets the same variables for its workers (``distributed.nanny.pre-sp
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One offline run.
+    """One run: offline (:func:`run_one`), or through the node graph by a layer above.
 
     ``overrides`` maps flat parameter names (``alpha``, ``effects.drive_lag_s``,
-    ``q_diag[2]`` for one entry of an array) or ``initial.*`` names to values.
+    ``q_diag[2]`` for one entry of an array) or ``initial.*`` names to values, applied
+    over ``base`` in order.
     """
 
     base: Config
@@ -72,6 +77,13 @@ class RunSpec:
     window_s: tuple[float, float] | None = None
     labels: tuple[tuple[str, Any], ...] = field(default=())
     """Extra columns copied into the row (e.g. which perturbation this run is)."""
+
+    def get(self, name: str, default: Any = None) -> Any:
+        """The label ``name``, else the last override of ``name``, else ``default``."""
+        for key, value in reversed((*self.overrides, *self.labels)):
+            if key == name:
+                return value
+        return default
 
 
 def check_name(name: str) -> None:
@@ -176,7 +188,7 @@ def run_one(spec: RunSpec) -> Row:
 
 
 class Engine:
-    """Maps run specs to rows, in order, locally or on a Dask cluster.
+    """Maps a function over items, in order, locally or on a Dask cluster.
 
     Parameters
     ----------
@@ -213,28 +225,39 @@ class Engine:
             self._client = None
 
     def map(self, specs: Sequence[RunSpec], progress: Progress | None = None) -> list[Row]:
-        """The rows of ``specs``, in their order; ``progress(done, total)`` as runs finish."""
-        total = len(specs)
-        rows: list[Row | None] = [None] * total
-        for done, (index, row) in enumerate(self._completed(specs), start=1):
-            rows[index] = row
+        """The rows of ``specs`` (:func:`run_one`), in their order."""
+        return self.run(run_one, specs, progress)
+
+    def run(self, function: Callable[[Item], Result], items: Sequence[Item],
+            progress: Progress | None = None) -> list[Result]:
+        """``function`` of every item, in the items' order; ``progress(done, total)``.
+
+        ``progress`` is called as each item finishes. Elsewhere than in this process,
+        ``function`` and the items are pickled: a function of a module's top level, items of
+        plain data.
+        """
+        total = len(items)
+        results: dict[int, Result] = {}
+        for done, (index, result) in enumerate(self._completed(function, items), start=1):
+            results[index] = result
             if progress is not None:
                 progress(done, total)
-        return [r for r in rows if r is not None]
+        return [results[index] for index in range(total)]
 
-    def _completed(self, specs: Sequence[RunSpec]) -> Iterator[tuple[int, Row]]:
+    def _completed(self, function: Callable[[Item], Result],
+                   items: Sequence[Item]) -> Iterator[tuple[int, Result]]:
         if self._client is not None:
-            yield from _dask_completed(self._client, specs)
-        elif self.workers == 1 or len(specs) == 1:
-            for index, spec in enumerate(specs):
-                yield index, run_one(spec)
+            yield from _dask_completed(self._client, function, items)
+        elif self.workers == 1 or len(items) == 1:
+            for index, item in enumerate(items):
+                yield index, function(item)
         else:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(
                     self.workers, mp_context=multiprocessing.get_context('spawn'))
             with set_for(WORKER_ENVIRON):  # a spawning pool starts its processes in submit()
-                futures: dict[Future[Row], int] = {
-                    self._pool.submit(run_one, spec): i for i, spec in enumerate(specs)}
+                futures: dict[Future[Result], int] = {
+                    self._pool.submit(function, item): i for i, item in enumerate(items)}
             for future in as_completed(futures):
                 yield futures[future], future.result()
 
@@ -251,9 +274,10 @@ def _dask_client(address: str) -> Any:
         raise ConfigError(f'cannot reach the Dask scheduler at {address}: {err}') from err
 
 
-def _dask_completed(client: Any, specs: Sequence[RunSpec]) -> Iterator[tuple[int, Row]]:
+def _dask_completed(client: Any, function: Callable[[Item], Result],
+                    items: Sequence[Item]) -> Iterator[tuple[int, Result]]:
     from distributed import as_completed as dask_completed
-    futures = client.map(run_one, list(specs), pure=False)
+    futures = client.map(function, list(items), pure=False)
     index = {f.key: i for i, f in enumerate(futures)}
     for future in dask_completed(futures):  # type: ignore[no-untyped-call]
         yield index[future.key], future.result()

@@ -11,21 +11,25 @@ report.md (tables beside the paper's), figures, the bags, results.json and .csv.
     experiment all --mode realtime --out reports/rt
     experiment table3 --rig-like # a rig-like column beside (config/rig_like.yaml)
 
-Independent runs go in parallel, one per CPU core (``--workers``), each in its own process
-and ROS domain (ROS_DOMAIN_ID and the ones after it); a lock-step run's results do not
-depend on it. Every output line of a run starts with ``[k/n] label``.
+Independent runs go in parallel, one per CPU core (``--workers``), on the studies Engine:
+each in its own process and on a ROS domain of its own, the first free ones from
+ROS_DOMAIN_ID on, held with a lock file while the runs go; a lock-step run's results do
+not depend on it. Every output line of a run starts with ``[k/n] label``.
+
+A run is a studies RunSpec: the parameters file as its base, the scenario, the controller
+(and, on the rig-like plant, the parameters of config/rig_like.yaml) as overrides, and
+its label and plant as labels.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Mapping, Sequence
+import contextlib
 import dataclasses
 from dataclasses import dataclass
 import json
 import math
-import multiprocessing
 import os
 from pathlib import Path
 import shutil
@@ -39,17 +43,26 @@ from rclpy.node import Node
 
 from cip_ros.analysis import analyze_run, load_run, plot_runs, RunAnalysis, RunData, to_csv
 from cip_ros.analysis.tables import format_number
-from cip_ros.core.config import Config, load_config, read_yaml
+from cip_ros.core.config import Config, load_config, read_yaml, ros_parameters, to_flat
 from cip_ros.core.errors import CipError, ConfigError
 from cip_ros.core.paper import paper_row
 from cip_ros.core.paths import check_output_folder
-from cip_ros.core.runner import run_closed_loop, with_controller
+from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import config_dir, get_scenario
 from cip_ros.graph.description import GraphArguments
 from cip_ros.graph.topics import JOINT_POSITIONS
 from cip_ros.nodes.plant_sim import PlantSim
 from cip_ros.nodes.sim_graph import compose, plant_finished
+from cip_ros.ros.domains import lock_domain, LOCKS, MAX_DOMAIN_ID
 from cip_ros.ros.spin import spin_nodes
+from cip_ros.studies.engine import (
+    build_config,
+    check_spec,
+    Engine,
+    INITIAL_NAMES,
+    RunSpec,
+    split_index,
+)
 from cip_ros.tools.arguments import (
     duration,
     MAX_GRAPH_DURATION_S,
@@ -59,35 +72,50 @@ from cip_ros.tools.arguments import (
 
 RIG_LIKE_FILE = config_dir() / 'rig_like.yaml'
 """The plant effects calibrate fitted to the paper's tables (docs/rig_like.md)."""
-MAX_DOMAIN_ID = 101
-"""The largest ROS_DOMAIN_ID ROS 2 recommends on Linux (docs.ros.org, domain IDs)."""
 
-
-@dataclass(frozen=True)
-class RunSpec:
-    """One run of an experiment."""
-
-    label: str
-    controller_type: str
-    alpha: float
-    scenario: str
-    plant: str = 'model'
-    """``model`` (the plant is the controller's model) or ``rig_like`` (RIG_LIKE_FILE)."""
-
-    def rig_like(self) -> RunSpec:
-        """The same run on the rig-like plant."""
-        return dataclasses.replace(self, label=f'{self.label}_rig_like', plant='rig_like')
-
-
-EXPERIMENTS: dict[str, tuple[RunSpec, ...]] = {
-    'table2': (RunSpec('ilqr', 'ilqr', 0.7, 'stabilization'),
-               RunSpec('smc_alpha0.7', 'smc', 0.7, 'stabilization')),
-    'table3': tuple(RunSpec(f'smc_alpha{a}', 'smc', a, 'stabilization')
-                    for a in (0.3, 0.5, 0.7, 0.9)),
-    'disturbance': (RunSpec('ilqr_disturbance', 'ilqr', 0.7, 'disturbance'),
-                    RunSpec('smc_disturbance', 'smc', 0.7, 'disturbance')),
+EXPERIMENTS: dict[str, tuple[tuple[str, str, float, str], ...]] = {
+    'table2': (('ilqr', 'ilqr', 0.7, 'stabilization'),
+               ('smc_alpha0.7', 'smc', 0.7, 'stabilization')),
+    'table3': tuple((f'smc_alpha{a}', 'smc', a, 'stabilization') for a in (0.3, 0.5, 0.7, 0.9)),
+    'disturbance': (('ilqr_disturbance', 'ilqr', 0.7, 'disturbance'),
+                    ('smc_disturbance', 'smc', 0.7, 'disturbance')),
 }
+"""Each experiment's runs: label, controller_type, alpha, scenario."""
 ORDER = ('table2', 'table3', 'disturbance')
+
+
+def experiment_specs(name: str, base: Config, duration_s: float | None) -> tuple[RunSpec, ...]:
+    """The runs of experiment ``name`` on the model plant, over ``base``."""
+    return tuple(RunSpec(base, get_scenario(scenario, base.scenario_file or None),
+                         (('controller_type', controller), ('alpha', alpha)),
+                         duration_s=duration_s, labels=(('label', label), ('plant', 'model')))
+                 for label, controller, alpha, scenario in EXPERIMENTS[name])
+
+
+def rig_like_overrides() -> tuple[tuple[str, Any], ...]:
+    """The parameters of RIG_LIKE_FILE (its ``/**`` blocks), as flat overrides."""
+    document = read_yaml(RIG_LIKE_FILE, 'parameters file')
+    return tuple(ros_parameters(document).items()) if document else ()
+
+
+def rig_like(spec: RunSpec, plant: Sequence[tuple[str, Any]]) -> RunSpec:
+    """The same run on the rig-like plant: ``plant`` (:func:`rig_like_overrides`) over it."""
+    return dataclasses.replace(spec, overrides=(*spec.overrides, *plant),
+                               labels=(('label', rig_like_label(spec)), ('plant', 'rig_like')))
+
+
+def run_label(spec: RunSpec) -> str:
+    """The run's name: its bag's, and its row's in the report."""
+    return str(spec.get('label'))
+
+
+def rig_like_label(spec: RunSpec) -> str:
+    """The label of the run's rig-like twin."""
+    return f'{run_label(spec)}_rig_like'
+
+
+def _plant(spec: RunSpec) -> str:
+    return str(spec.get('plant', 'model'))
 
 
 class _Progress(Node):
@@ -114,13 +142,13 @@ class _Progress(Node):
 
 @dataclass(frozen=True)
 class RunJob:
-    """Everything one run needs, picklable for a worker process."""
+    """One graph run for the Engine: the run and how the graph makes it (picklable)."""
 
     spec: RunSpec
     bag: Path
     params_file: Path
+    """The parameters file the nodes read (``spec.base`` holds its values)."""
     mode: str
-    duration_s: float | None
     storage: str
     progress_s: float
     tag: str
@@ -142,15 +170,14 @@ def run_job(job: RunJob) -> RunResult:
     """Run, record and analyse one run (in this process or a worker)."""
     if job.domain_id is not None:
         os.environ['ROS_DOMAIN_ID'] = str(job.domain_id)
-    spec = job.spec
-    print(f'{job.tag}: {spec.controller_type}, alpha {spec.alpha}, {spec.scenario}, '
-          f'{spec.plant} plant, {job.mode}', flush=True)
-    wall = run_graph(spec, job.bag, job.params_file, job.mode, job.duration_s, job.storage,
-                     job.progress_s, job.tag)
+    spec, plant = job.spec, _plant(job.spec)
+    print(f'{job.tag}: {spec.get("controller_type")}, alpha {spec.get("alpha")}, '
+          f'{spec.scenario.name}, {plant} plant, {job.mode}', flush=True)
+    wall = run_graph(job)
     # The rig-like runs are measured as the rig measures: from the encoder reading.
     analysis = analyze_run(load_run(job.bag),
-                           state=JOINT_POSITIONS.name if spec.plant == 'rig_like' else None)
-    ideal = _ideal(spec, job.params_file, job.duration_s) if spec.plant == 'model' else {}
+                           state=JOINT_POSITIONS.name if plant == 'rig_like' else None)
+    ideal = _ideal(spec) if plant == 'model' else {}
     m = analysis.metrics
     print(f'{job.tag}: done in {wall:.1f} s: IAE_x {m.iae_x:.4f} m s, IAE_theta '
           f'{m.iae_theta:.4f} rad s, IAC {m.iac:.4f} m/s', flush=True)
@@ -158,20 +185,61 @@ def run_job(job: RunJob) -> RunResult:
 
 
 def run_jobs(jobs: Sequence[RunJob], workers: int) -> list[RunResult]:
-    """The runs, ``workers`` at a time, each in its own process and ROS domain.
+    """The runs, ``workers`` at a time on the studies Engine, in their order.
 
-    A lock-step run is deterministic, so its results do not depend on what runs beside it.
-    With one worker the runs go one after the other in this process.
+    In parallel every run has a ROS domain of its own (:func:`reserved_domains`); a
+    lock-step run is deterministic, so its results do not depend on what runs beside it.
+    With one worker the runs go one after the other in this process, on its domain.
     """
-    if workers <= 1 or len(jobs) <= 1:
-        return [run_job(job) for job in jobs]
-    base = int(os.environ.get('ROS_DOMAIN_ID', '0') or 0)
-    placed = [dataclasses.replace(job, domain_id=(base + k) % (MAX_DOMAIN_ID + 1))
-              for k, job in enumerate(jobs)]
-    # spawn: a fresh interpreter per worker, never a fork of a process with DDS threads.
-    context = multiprocessing.get_context('spawn')
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        return list(pool.map(run_job, placed))
+    with contextlib.ExitStack() as stack:
+        if workers > 1 and len(jobs) > 1:
+            domains = stack.enter_context(reserved_domains(len(jobs), _domain_id()))
+            jobs = [dataclasses.replace(job, domain_id=domain)
+                    for job, domain in zip(jobs, domains, strict=True)]
+        engine = stack.enter_context(Engine(workers))  # closed (its runs over) first
+        return engine.run(run_job, jobs)
+
+
+def _domain_id() -> int:
+    text = os.environ.get('ROS_DOMAIN_ID', '')
+    try:
+        return int(text or 0)
+    except ValueError as err:
+        raise ConfigError(f'ROS_DOMAIN_ID = {text!r} is not a whole number') from err
+
+
+@contextlib.contextmanager
+def reserved_domains(count: int, first: int) -> Iterator[list[int]]:
+    """``count`` ROS_DOMAIN_IDs no other process holds, from ``first`` on, held for the block.
+
+    Each is held with an advisory lock on a file of its own in LOCKS, where the
+    graph tests hold theirs: two lock-step graphs on one domain take each other's samples,
+    and their loop nodes stop.
+
+    Raises
+    ------
+    ConfigError
+        If fewer than ``count`` of 0 .. MAX_DOMAIN_ID are free, or no lock can be made.
+    """
+    with contextlib.ExitStack() as held:
+        domains: list[int] = []
+        try:
+            for k in range(MAX_DOMAIN_ID + 1):
+                if len(domains) == count:
+                    break
+                domain = (first + k) % (MAX_DOMAIN_ID + 1)
+                handle = lock_domain(domain)
+                if handle is not None:
+                    held.callback(handle.close)
+                    domains.append(domain)
+        except OSError as err:
+            raise ConfigError(f'cannot hold ROS domains in {LOCKS}: '
+                              f'{err.strerror or err} (--workers 1 needs none)') from err
+        if len(domains) < count:
+            raise ConfigError(f'{count} runs in parallel need as many free ROS domains; '
+                              f'{len(domains)} of 0..{MAX_DOMAIN_ID} are (locks in '
+                              f'{LOCKS}; --workers 1 needs none)')
+        yield domains
 
 
 def default_workers() -> int:
@@ -179,36 +247,51 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)))
 
 
-def run_graph(spec: RunSpec, bag: Path, params_file: Path, mode: str,
-              duration_s: float | None, storage: str, progress_s: float,
-              tag: str | None = None) -> float:
-    """One recorded run of the composed graph; returns its wall time (s)."""
-    files = [params_file, *([RIG_LIKE_FILE] if spec.plant == 'rig_like' else [])]
-    metadata = {'label': spec.label, 'controller_type': spec.controller_type,
-                'alpha': spec.alpha, 'scenario': spec.scenario, 'mode': mode,
-                'plant': spec.plant, 'sensors': 'encoders',
-                'sample_rate_hz': load_config(params_file).sample_rate_hz}
-    extra: dict[str, Any] = {'recorder.storage': storage,
+def graph_parameters(spec: RunSpec) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The run's flat configuration, and its overrides as whole parameters for every node.
+
+    An entry such as ``q_diag[2]`` becomes its whole array; the graph takes no ``initial.*``
+    (the plant starts from its scenario's initial state).
+    """
+    initial = [name for name, _ in spec.overrides if name in INITIAL_NAMES]
+    if initial:
+        raise ConfigError(f'{initial[0]}: a graph run starts from the initial state of '
+                          f'its scenario')
+    flat = to_flat(build_config(spec.base, spec.overrides))
+    names = dict.fromkeys(split_index(name)[0] for name, _ in spec.overrides)
+    return flat, {name: flat[name] for name in names}
+
+
+def run_graph(job: RunJob) -> float:
+    """One recorded run of the composed graph; returns its wall time (s).
+
+    The nodes read ``job.params_file``, then the spec's overrides, as from a parameters
+    file after it; the bag's metadata keeps them (``overrides``).
+    """
+    spec = job.spec
+    flat, parameters = graph_parameters(spec)
+    metadata = {'label': run_label(spec), 'controller_type': flat['controller_type'],
+                'alpha': flat['alpha'], 'scenario': spec.scenario.name, 'mode': job.mode,
+                'plant': _plant(spec), 'sensors': 'encoders',
+                'sample_rate_hz': flat['sample_rate_hz'], 'overrides': json.dumps(parameters)}
+    extra: dict[str, Any] = {**parameters, 'recorder.storage': job.storage,
                              'recorder.metadata_json': json.dumps(metadata)}
-    if duration_s is not None:
-        extra['sim.duration_s'] = duration_s
-    graph = GraphArguments(params_file=str(params_file), record=True, bag_path=str(bag),
-                           mode=mode, controller_type=spec.controller_type,
-                           alpha=str(spec.alpha), scenario=spec.scenario, extra=extra)
+    if spec.duration_s is not None:
+        extra['sim.duration_s'] = spec.duration_s
+    graph = GraphArguments(params_file=str(job.params_file), record=True, bag_path=str(job.bag),
+                           mode=job.mode, scenario=spec.scenario.name, extra=extra)
     created: list[Node] = []
 
     def plant() -> PlantSim | None:
         node = created[0] if created else None
         return node if isinstance(node, PlantSim) else None
 
-    label = tag or spec.label
-    factories = compose(graph, [lambda: _Progress(plant, label, progress_s)], created)
+    factories = compose(graph, [lambda: _Progress(plant, job.tag, job.progress_s)], created)
     start = time.monotonic()
-    code = spin_nodes(factories, ['experiment', '--ros-args',
-                                  *(a for f in files for a in ('--params-file', str(f)))],
-                      until=plant_finished)
+    code = spin_nodes(factories, ['experiment', '--ros-args', '--params-file',
+                                  str(job.params_file)], until=plant_finished)
     if code != 0:
-        raise CipError(f'run {spec.label} failed (exit code {code})')
+        raise CipError(f'run {run_label(spec)} failed (exit code {code})')
     return time.monotonic() - start
 
 
@@ -217,13 +300,13 @@ def _cell(value: float | None, digits: int = 4) -> str:
 
 
 def _paper(spec: RunSpec) -> dict[str, float]:
-    return paper_row(spec.controller_type, spec.alpha, spec.scenario) or {}
+    return paper_row(spec.get('controller_type'), spec.get('alpha'), spec.scenario.name) or {}
 
 
-def _ideal(spec: RunSpec, params_file: Path, duration_s: float | None) -> dict[str, float]:
-    config = with_controller(load_config(params_file), spec.controller_type, spec.alpha)
-    run = run_closed_loop(config, get_scenario(spec.scenario), sensors='ideal',
-                          duration_s=duration_s)
+def _ideal(spec: RunSpec) -> dict[str, float]:
+    """The indices of the run offline, with the true state fed back."""
+    run = run_closed_loop(build_config(spec.base, spec.overrides), spec.scenario,
+                          sensors='ideal', duration_s=spec.duration_s)
     return run.metrics().as_dict()
 
 
@@ -233,7 +316,7 @@ def index_table(specs: Sequence[RunSpec], analyses: dict[str, RunAnalysis],
 
     With rig-like runs among the analyses, each index gets their column too.
     """
-    rig = {spec.label: analyses.get(spec.rig_like().label) for spec in specs}
+    rig = {run_label(spec): analyses.get(rig_like_label(spec)) for spec in specs}
     with_rig = any(a is not None for a in rig.values())
     sources = ('graph', *(('rig-like',) if with_rig else ()), 'ideal', 'paper')
     head = '| run | ' + ' | '.join(
@@ -243,10 +326,10 @@ def index_table(specs: Sequence[RunSpec], analyses: dict[str, RunAnalysis],
         ' | peak abs(x) (m) graph | paper | settling x (s) graph |'
     lines = [head, '|---|' + '---:|' * (3 * len(sources) + 3)]
     for spec in specs:
-        m = analyses[spec.label].metrics
-        i = ideal[spec.label]
+        m = analyses[run_label(spec)].metrics
+        i = ideal[run_label(spec)]
         p = _paper(spec)
-        r = rig[spec.label]
+        r = rig[run_label(spec)]
         cells = []
         for key in ('iae_x', 'iae_theta', 'iac'):
             cells.append(_cell(getattr(m, key)))
@@ -255,7 +338,7 @@ def index_table(specs: Sequence[RunSpec], analyses: dict[str, RunAnalysis],
             cells += [_cell(i[key]), _cell(p.get(key))]
         cells += [_cell(m.peak_cart_m, 3), _cell(p.get('peak_cart_m'), 2),
                   _cell(m.settling_time_x_s, 2)]
-        lines.append(f'| {spec.label} | ' + ' | '.join(cells) + ' |')
+        lines.append(f'| {run_label(spec)} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
 
@@ -265,10 +348,10 @@ def disturbance_table(specs: Sequence[RunSpec], runs: dict[str, RunData]) -> str
                ('sine, 70-90 s', 70.0, 90.0), ('after, 90-100 s', 90.0, 100.0))
     head = '| run | ' + ' | '.join(f'{w[0]}: peak abs(x) (m) / IAE_x (m s)' for w in windows)
     lines = [head + ' |', '|---|' + '---:|' * len(windows)]
-    for spec in _with_rig_like(specs, runs):
-        run = runs[spec.label]
+    for name, plant in _with_rig_like(specs, runs):
+        run = runs[name]
         end = float(run.time_s('ground_truth/state')[-1])
-        state = JOINT_POSITIONS.name if spec.plant == 'rig_like' else None
+        state = JOINT_POSITIONS.name if plant == 'rig_like' else None
         cells = []
         for _, lo, hi in windows:
             if end < hi - 1e-6:
@@ -276,13 +359,15 @@ def disturbance_table(specs: Sequence[RunSpec], runs: dict[str, RunData]) -> str
                 continue
             m = analyze_run(run, window=(lo, hi), state=state).metrics
             cells.append(f'{m.peak_cart_m:.3f} / {m.iae_x:.4f}')
-        lines.append(f'| {spec.label} | ' + ' | '.join(cells) + ' |')
+        lines.append(f'| {name} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
 
-def _with_rig_like(specs: Sequence[RunSpec], done: Mapping[str, object]) -> list[RunSpec]:
-    """``specs``, each followed by its rig-like run when that was made."""
-    return [s for spec in specs for s in (spec, spec.rig_like()) if s.label in done]
+def _with_rig_like(specs: Sequence[RunSpec],
+                   done: Mapping[str, object]) -> list[tuple[str, str]]:
+    """Label and plant of ``specs``, each followed by its rig-like run's when that was made."""
+    pairs = (((run_label(s), _plant(s)), (rig_like_label(s), 'rig_like')) for s in specs)
+    return [(name, plant) for pair in pairs for name, plant in pair if name in done]
 
 
 def _loop_health(analyses: dict[str, RunAnalysis], walls: dict[str, float]) -> list[str]:
@@ -425,6 +510,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def run_experiments(specs: Mapping[str, Sequence[RunSpec]], args: argparse.Namespace,
+                    params_file: Path, out: Path) -> dict[str, RunResult]:
+    """Every run of the experiments once (then its rig-like run with ``--rig-like``), by label.
+
+    Every run's parameters are checked before the first starts.
+    """
+    unique = list({run_label(s): s for runs in specs.values() for s in runs}.values())
+    if args.rig_like:
+        plant = rig_like_overrides()
+        unique = [s for spec in unique for s in (spec, rig_like(spec, plant))]
+    for spec in unique:
+        check_spec(spec)
+    jobs = [RunJob(spec, out / 'bags' / run_label(spec), params_file, args.mode, args.storage,
+                   args.progress, f'[{k}/{len(unique)}] {run_label(spec)}')
+            for k, spec in enumerate(unique, 1)]
+    count = min(args.workers or default_workers(), len(jobs))
+    if count > 1:
+        print(f'{len(jobs)} runs, {count} at a time', flush=True)
+    return {run_label(spec): result
+            for spec, result in zip(unique, run_jobs(jobs, count), strict=True)}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run, record, analyse, report."""
     parser = build_parser()
@@ -439,28 +546,16 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         check_params(params_file, args.rig_like)
+        base = load_config(params_file)
+        specs = {n: experiment_specs(n, base, args.duration) for n in names}
         prepare_out(out)
-        runs: dict[str, RunData] = {}
-        analyses: dict[str, RunAnalysis] = {}
-        ideal: dict[str, dict[str, float]] = {}
-        walls: dict[str, float] = {}
-        specs = {n: EXPERIMENTS[n] for n in names}
-        unique = list({s.label: s for n in names for s in specs[n]}.values())
-        if args.rig_like:
-            unique = [s for spec in unique for s in (spec, spec.rig_like())]
-        jobs = [RunJob(spec, out / 'bags' / spec.label, params_file, args.mode, args.duration,
-                       args.storage, args.progress, f'[{k}/{len(unique)}] {spec.label}')
-                for k, spec in enumerate(unique, 1)]
-        count = min(args.workers or default_workers(), len(jobs))
-        if count > 1:
-            print(f'{len(jobs)} runs, {count} at a time', flush=True)
-        for spec, result in zip(unique, run_jobs(jobs, count), strict=True):
-            walls[spec.label] = result.wall_s
-            analyses[spec.label] = result.analysis
-            ideal[spec.label] = result.ideal
-            runs[spec.label] = load_run(out / 'bags' / spec.label)
+        results = run_experiments(specs, args, params_file, out)
+        analyses = {name: r.analysis for name, r in results.items()}
+        ideal = {name: r.ideal for name, r in results.items()}
+        walls = {name: r.wall_s for name, r in results.items()}
+        runs = {name: load_run(out / 'bags' / name) for name in results}
         for name in names:
-            plot_runs([runs[s.label] for s in _with_rig_like(specs[name], runs)],
+            plot_runs([runs[label] for label, _ in _with_rig_like(specs[name], runs)],
                       out / 'figures' / name)
         to_csv(list(analyses.values()), out / 'results.csv')
         (out / 'results.json').write_text(json.dumps(

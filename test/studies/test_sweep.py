@@ -106,6 +106,24 @@ def test_every_core_and_one_process_give_the_same_rows(stabilization: Scenario) 
         assert json.dumps(one.map(specs)) == json.dumps(two.map(specs))
 
 
+def test_the_engine_maps_any_picklable_function_in_order() -> None:
+    items = [16.0, 1.0, 9.0, 4.0]
+    calls: list[tuple[int, int]] = []
+    with Engine(1) as one, Engine(2) as two:
+        assert one.run(math.sqrt, items) == [4.0, 1.0, 3.0, 2.0]
+        assert two.run(math.sqrt, items, lambda done, total: calls.append((done, total))) \
+            == [4.0, 1.0, 3.0, 2.0]
+        # In the pool's processes, with their environment.
+        assert two.run(os.getenv, list(WORKER_ENVIRON)) == list(WORKER_ENVIRON.values())
+    assert calls == [(1, 4), (2, 4), (3, 4), (4, 4)]
+
+
+def test_a_spec_gives_its_labels_then_its_last_overrides(stabilization: Scenario) -> None:
+    spec = RunSpec(Config(), stabilization, (('alpha', 0.3), ('alpha', 0.5), ('label', 'o')),
+                   labels=(('label', 'run'),))
+    assert (spec.get('alpha'), spec.get('label'), spec.get('k_sw', 1.0)) == (0.5, 'run', 1.0)
+
+
 @pytest.mark.skipif(not Path('/proc/self/task').is_dir(), reason='needs /proc')
 def test_the_pools_processes_start_with_one_blas_thread(stabilization: Scenario) -> None:
     specs = [RunSpec(Config(), stabilization, (('alpha', a),), duration_s=SHORT)

@@ -13,10 +13,14 @@ import pytest
 import reference_loop as ref
 
 from cip_ros.analysis import load_run
+from cip_ros.core.config import load_config
+from cip_ros.core.scenarios import config_dir
 from cip_ros.graph.description import GraphArguments
 from cip_ros.graph.topics import LOOP_TOPICS
 from cip_ros.nodes.sim_graph import compose, plant_finished
 from cip_ros.ros.spin import spin_nodes
+from cip_ros.studies.engine import build_config
+from cip_ros.tools import experiment
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
@@ -121,6 +125,30 @@ def test_runs_in_parallel_give_the_results_of_runs_one_after_the_other(
     assert 'at a time' not in result.stdout
     # Every index, count and statistic of both runs, to the last digit.
     assert _results_without_paths(out) == _results_without_paths(parallel_report[0])
+
+
+def test_a_rig_like_run_is_its_model_run_with_the_rig_like_file_over_it() -> None:
+    base = load_config(config_dir() / 'cip_ros.yaml')
+    model = experiment.experiment_specs('table2', base, 2.0)[0]
+    rig = experiment.rig_like(model, experiment.rig_like_overrides())
+    assert experiment.run_label(rig) == 'ilqr_rig_like' and rig.get('plant') == 'rig_like'
+    assert build_config(rig.base, rig.overrides) == build_config(
+        load_config(experiment.RIG_LIKE_FILE, base), model.overrides)
+    _, parameters = experiment.graph_parameters(rig)
+    assert parameters['effects.tip_mass_kg'] == load_config(
+        experiment.RIG_LIKE_FILE, base).effects.tip_mass_kg
+    assert (parameters['controller_type'], parameters['alpha']) == ('ilqr', 0.7)
+
+
+def test_parallel_runs_hold_domains_no_other_process_holds() -> None:
+    first = fresh_domain_id()  # held by this process: not handed out
+    with experiment.reserved_domains(3, first) as mine:
+        assert len(set(mine)) == 3 and first not in mine
+        assert all(0 <= d <= experiment.MAX_DOMAIN_ID for d in mine)
+        with experiment.reserved_domains(2, first) as others:
+            assert not set(others) & set(mine)
+    with experiment.reserved_domains(3, first) as again:  # released after the block
+        assert again == mine
 
 
 def test_experiment_rejects_a_bad_parameter_file(tmp_path: Path) -> None:

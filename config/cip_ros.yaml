@@ -228,3 +228,15 @@
       # How frames reach the executor from the serial reader thread: task: an executor task per
       # burst of frames; timer: a queue drained at the sample rate
       handoff: task
+    realtime:
+      # Real-time priority of the loop's threads (the executor, the DDS receive threads of its
+      # topics, a rig's serial reader); 0 = off, normal scheduling. Refused by the system: one line
+      # naming the fix, a WARN on /diagnostics, and the loop runs on
+      priority: 0
+      # Real-time class: fifo (SCHED_FIFO) or rr (SCHED_RR)
+      policy: fifo
+      # The CPU the loop's threads run on (-1 = any); keep other work off it
+      cpu: -1
+      # With priority > 0: lock the process's memory (mlockall) and fault in a heap reserve before
+      # the loop starts
+      lock_memory: true

@@ -20,6 +20,7 @@ import sqlite3
 import threading
 
 from cip_ros.bags.metadata import METADATA_VERSION, ROS_DISTRO
+from cip_ros.core.scheduling import normal_scheduling
 
 SCHEMA_VERSION = 4
 """rosbag2_storage_sqlite3's ``kDBSchemaVersion_``."""
@@ -177,6 +178,7 @@ class Sqlite3Storage:
         return error
 
     def _commit_loop(self) -> None:
+        normal_scheduling()  # started by the recorder's callback: never ahead of the loop
         while True:
             with self._done:
                 while self._batch is None and not self._stopping:

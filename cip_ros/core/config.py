@@ -369,6 +369,28 @@ class RigConfig:
 
 
 @dataclass(frozen=True)
+class RealtimeConfig:
+    """Real-time scheduling of a process's loop threads (docs/realtime.md).
+
+    A process takes the values its loop nodes are given (a process of the recorder alone
+    keeps normal scheduling); set them for every node, with ``-p`` or under ``/**``.
+    """
+
+    priority: int = param(0, '', "Real-time priority of the loop's threads (the executor, "
+                          "the DDS receive threads of its topics, a rig's serial reader); 0 = "
+                          'off, normal scheduling. Refused by the system: one line naming the '
+                          'fix, a WARN on /diagnostics, and the loop runs on', low=0, high=98,
+                          fixed=True)
+    policy: str = param('fifo', '', 'Real-time class: fifo (SCHED_FIFO) or rr (SCHED_RR)',
+                        choices=('fifo', 'rr'), fixed=True)
+    cpu: int = param(-1, '', "The CPU the loop's threads run on (-1 = any); keep other work "
+                     'off it', low=-1, high=1023, fixed=True)
+    lock_memory: bool = param(True, '', "With priority > 0: lock the process's memory "
+                              '(mlockall) and fault in a heap reserve before the loop starts',
+                              fixed=True)
+
+
+@dataclass(frozen=True)
 class Config:
     """Everything a run needs: the top-level settings and one section per subject."""
 
@@ -401,6 +423,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     rig: RigConfig = field(default_factory=RigConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     @property
     def dt_s(self) -> float:
@@ -429,6 +452,7 @@ SECTIONS: dict[str, Section] = {
     'sim': Section('sim.', ('plant_sim',)),
     'recorder': Section('recorder.', ('recorder',)),
     'rig': Section('rig.', ('rig_bridge',)),
+    'realtime': Section('realtime.', NODES),
 }
 """Sections of Config; top-level fields of Config name their nodes themselves."""
 

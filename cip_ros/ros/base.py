@@ -49,6 +49,7 @@ from cip_ros.ros.housekeeping import held_job, HOUSEKEEPING
 from cip_ros.ros.logs import callback_done, callback_of, route_core_logging, ThrottledLog
 from cip_ros.ros.parameters import NodeParameters
 from cip_ros.ros.qos import PROFILES
+from cip_ros.ros.realtime import degraded, status_values
 from cip_ros.sim.pacing import CLOCK_PERIOD_NS
 
 Prepared = TypeVar('Prepared')
@@ -370,11 +371,17 @@ class CipNode(Node):
         if self._single:
             values.append(('samples_unused_while_contested',
                            sum(w.unused for w, _ in self._single)))
+        if self.CHAIN_PLACE:
+            values += status_values()
+            if self.realtime:
+                values.append(('longest_chain_gap_ms', HOUSEKEEPING.longest_gap_ns() / 1e6))
         if self.fault is not None:
             return Health.ERROR, f'fault: {self.fault}', values
         contested = [w.contested for w, _ in self._single if w.contested is not None]
         if contested:
             return Health.ERROR, contested[0], values
+        if self.CHAIN_PLACE:
+            level, message = degraded(level, message)
         return level, message, values
 
     def health(self) -> NodeStatus:

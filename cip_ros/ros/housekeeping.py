@@ -29,6 +29,8 @@ LOOP_GONE_S = 0.005
 """No chain has ended for this long: the loop is not running, a job runs at once."""
 LONGEST_HOLD_S = 0.05
 """A held job runs at the latest this long after it fell due."""
+GAP_WINDOW_NS = 1_000_000_000
+"""The window of :meth:`Housekeeping.longest_gap_ns` (steady clock)."""
 
 
 class Housekeeping:
@@ -43,6 +45,8 @@ class Housekeeping:
         self._last_end_ns = -1 << 62
         self.held_total = 0
         """Jobs that waited for a chain's end (for tests and profiles)."""
+        self._gap_ns = self._previous_gap_ns = 0
+        self._window_start_ns = clock_ns()
 
     def register(self, node: object, place: int) -> None:
         """A loop node of this process at ``place`` in the chain (1 = first)."""
@@ -77,7 +81,13 @@ class Housekeeping:
         """A node at ``place`` has done its output: at the chain's end, run one held job."""
         if place != self.chain_end:
             return
-        self._last_end_ns = now = self._clock_ns()
+        now = self._clock_ns()
+        if now - self._window_start_ns >= GAP_WINDOW_NS:
+            self._previous_gap_ns, self._gap_ns = self._gap_ns, 0
+            self._window_start_ns = now
+        if self._last_end_ns > -1 << 61:  # not the first chain
+            self._gap_ns = max(self._gap_ns, now - self._last_end_ns)
+        self._last_end_ns = now
         if self._held:
             self._held.popleft()[2]()
             self._run_overdue(now)
@@ -85,6 +95,15 @@ class Housekeeping:
     def _run_overdue(self, now: int) -> None:
         while self._held and now - self._held[0][0] > LONGEST_HOLD_S * 1e9:
             self._held.popleft()[2]()
+
+    def longest_gap_ns(self) -> int:
+        """The longest time between two chain ends over the last one to two windows (ns).
+
+        The loop's worst pause as this process saw it: one sample period while the loop
+        keeps pace, more where the process waited (a busy machine, a page fault, a
+        collection). 0 before two chains have ended.
+        """
+        return max(self._gap_ns, self._previous_gap_ns)
 
     @property
     def held(self) -> int:

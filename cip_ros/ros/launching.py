@@ -51,6 +51,8 @@ def argument_table(rig: bool) -> list[tuple[str, str, str]]:
         ('alpha', '', 'reaching-law power of the SMC, 0 < alpha < 1; empty: the file decides'),
         ('scenario', '', "scenario of scenarios.yaml: plant_sim's initial state and duration, "
          'the disturbance the stepper driver injects; empty: the file decides'),
+        ('realtime_priority', '', "real-time priority of every loop process's loop threads "
+         '(1-98, docs/realtime.md); 0: off; empty: the parameters file decides'),
         ('record', 'false', 'true: record a bag with the recorder'),
         ('bag_path', '', 'bag folder to create when recording (empty: bags/cip_<date>_<time>)'),
         ('rviz', 'false', 'true: robot_state_publisher and RViz show the cart and pendulum'),
@@ -78,7 +80,12 @@ def declare(rig: bool) -> list[DeclareLaunchArgument]:
 
 def graph_arguments(values: dict[str, str], rig: bool) -> GraphArguments:
     """The launch configurations as the graph description's arguments."""
-    extra = {'rig.port': values['port']} if rig and values.get('port') else {}
+    extra: dict[str, Any] = {'rig.port': values['port']} if rig and values.get('port') else {}
+    if values.get('realtime_priority'):
+        text = values['realtime_priority']
+        if not text.isdigit() or int(text) > 98:
+            raise ValueError(f'realtime_priority = {text!r} must be a whole number 0-98')
+        extra['realtime.priority'] = int(text)
     return GraphArguments(
         params_file=values['params_file'], namespace=values['namespace'],
         sim=not rig and values.get('sim', 'true') == 'true', record=values['record'] == 'true',

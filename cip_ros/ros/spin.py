@@ -37,6 +37,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from cip_ros.core.errors import CipError, ConfigError
+from cip_ros.core.scheduling import LOOP_THREADS
 from cip_ros.ros.command_line import (
     CheckedParameterFiles,
     DEFAULT_NAMESPACE,
@@ -45,6 +46,7 @@ from cip_ros.ros.command_line import (
     with_default_namespace,
 )
 from cip_ros.ros.logs import log_at
+from cip_ros.ros.realtime import set_up as set_up_realtime
 from cip_ros.ros.transport import transport_chosen
 
 SPIN_WAIT_S = 0.1
@@ -204,6 +206,15 @@ def end_process(code: int) -> NoReturn:
     os._exit(code)
 
 
+def _real_time(nodes: Sequence[Node]) -> None:
+    """The nodes' real-time set-up, before the executor (whose threads then inherit it)."""
+    logger = rclpy.logging.get_logger('cip_ros.realtime')
+    LOOP_THREADS.report = logger.warning
+    line = set_up_realtime(nodes)
+    if line is not None:
+        logger.info(line)
+
+
 def _spin(factories: Sequence[Callable[[], Node]],
           until: Callable[[Sequence[Node]], Future[bool] | None] | None,
           stop: StopRequest, shutdown_limit_s: float | None) -> int:
@@ -217,6 +228,7 @@ def _spin(factories: Sequence[Callable[[], Node]],
         # takes about 45 ms, a pause the 1 kHz loop would feel; frozen, about 0.05 ms.
         gc.collect()
         gc.freeze()
+        _real_time(nodes)
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)

@@ -5,9 +5,11 @@ new command of the loop came in during it: *in time* if it answers the sample ju
 ending, *late* if it answers an older one. Older commands that a newer one overtook
 before a tick are *superseded*. A cycle without a new command of the loop is *missed*
 (the previous rate is held, or a command the stepper driver issued on its own, its
-watchdog's stop ramp, whose stamp is no sample's, is applied: *unsolicited*). The
-end-to-end latency of every reply (its arrival minus its sample's stamp) goes into a
-histogram, so hours of samples cost the same memory as one.
+watchdog's stop ramp, whose stamp is no sample's, is applied: *unsolicited*). Missed
+cycles in a row are a *gap*: the loop paused for that long, as the device saw it; gaps
+of at least GAP_COUNTS cycles are counted. The end-to-end latency of every reply (its
+arrival minus its sample's stamp) goes into a histogram, so hours of samples cost the
+same memory as one.
 """
 
 from __future__ import annotations
@@ -17,6 +19,10 @@ import math
 from typing import Any
 
 from cip_ros.core.stats import LatencyHistogram
+
+GAP_COUNTS = (5, 20)
+"""Gaps (missed cycles in a row) of at least these many cycles are counted (5 and 20 ms
+at 1 kHz)."""
 
 
 class CycleCounter:
@@ -41,6 +47,11 @@ class CycleCounter:
         self.latency = LatencyHistogram()
         self._window_applied = 0
         self._window_missed = 0
+        self._gap = 0
+        self.longest_gap = 0
+        """The most cycles missed in a row."""
+        self.gaps = dict.fromkeys(GAP_COUNTS, 0)
+        """Gaps of at least each of GAP_COUNTS cycles."""
 
     def sample(self, stamp_ns: int) -> None:
         """A sample went out stamped ``stamp_ns``."""
@@ -72,7 +83,7 @@ class CycleCounter:
         commands came since the last cycle (all but the newest are superseded).
         """
         if command_stamp_ns is None:
-            self.missed += 1
+            self._missed()
             return
         self.superseded += max(0, received - 1)
         if command_stamp_ns == current_ns:
@@ -83,7 +94,18 @@ class CycleCounter:
             self.late += 1
         else:
             self.unsolicited += 1
-            self.missed += 1
+            self._missed()
+            return
+        self._gap = 0
+
+    def _missed(self) -> None:
+        self.missed += 1
+        self._gap += 1
+        if self._gap > self.longest_gap:
+            self.longest_gap = self._gap
+        for length in GAP_COUNTS:
+            if self._gap == length:  # counted once, when the gap reaches the length
+                self.gaps[length] += 1
 
     def applied_in_lockstep(self) -> None:
         """A lock-step cycle: its own sample's command, always in time."""
@@ -124,7 +146,11 @@ class CycleCounter:
                 'applied_fraction': self.applied / total if total else math.nan,
                 'in_time_fraction': self.in_time / total if total else math.nan,
                 'latency_median_ms': self.latency.percentile_ns(50.0) * 1e-6,
-                'latency_p99_ms': self.latency.percentile_ns(99.0) * 1e-6}
+                'latency_p99_ms': self.latency.percentile_ns(99.0) * 1e-6,
+                'latency_max_ms': self.latency.largest_ns * 1e-6 if self.latency.count
+                else math.nan,
+                'longest_gap': self.longest_gap,
+                **{f'gaps_{n}': count for n, count in self.gaps.items()}}
 
     def summary(self, samples: int, realtime: bool, held: int) -> str:
         """The closing log line of a run: cycles applied and missed, end-to-end latency."""
@@ -134,6 +160,9 @@ class CycleCounter:
         if realtime:
             text += (f' ({st["in_time"]} in their own cycle, {st["late"]} late, '
                      f'{st["superseded"]} superseded); end-to-end latency median '
-                     f'{st["latency_median_ms"]:.3f} ms, p99 {st["latency_p99_ms"]:.3f} ms '
-                     f'over {st["replies"]} replies; held {held} samples before the start')
+                     f'{st["latency_median_ms"]:.3f} ms, p99 {st["latency_p99_ms"]:.3f} ms, '
+                     f'max {st["latency_max_ms"]:.3f} ms over {st["replies"]} replies; '
+                     f'longest gap {st["longest_gap"]} cycles, '
+                     + ', '.join(f'{st[f"gaps_{n}"]} of >= {n}' for n in GAP_COUNTS)
+                     + f'; held {held} samples before the start')
         return text

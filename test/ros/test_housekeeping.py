@@ -100,3 +100,30 @@ def test_a_node_that_leaves_takes_its_jobs_and_its_place() -> None:
     assert ran == ['encoder']
     house.unregister('encoder')
     assert house.chain_end == 0
+
+
+def test_the_longest_gap_between_chain_ends_covers_the_last_window() -> None:
+    house, clock, _ = _house()
+    house.register('plant', 5)
+    assert house.longest_gap_ns() == 0
+    for gap_ms in (1, 1, 7, 1):  # one pause of 7 ms among 1 ms samples
+        house.chain_done(5)
+        clock.now += gap_ms * MS
+    house.chain_done(4)  # not the chain's end: not a sample of the process's loop
+    house.chain_done(5)
+    assert house.longest_gap_ns() == 7 * MS
+    clock.now += 1000 * MS - 10 * MS  # the next window starts: the pause is still reported
+    house.chain_done(5)
+    for _ in range(3):
+        clock.now += 1 * MS
+        house.chain_done(5)
+    assert house.longest_gap_ns() == 990 * MS  # the gap that ended the window was the longest
+    clock.now += 1000 * MS
+    house.chain_done(5)
+    clock.now += 2 * MS
+    house.chain_done(5)
+    clock.now += 1000 * MS
+    house.chain_done(5)  # two windows on, the old figures are gone
+    clock.now += 1 * MS
+    house.chain_done(5)
+    assert house.longest_gap_ns() == 1000 * MS

@@ -194,3 +194,14 @@ def test_the_launch_files_are_the_thin_wrappers(launching: types.ModuleType, nam
     names = [e.args[0] for e in description.args[0]
              if type(e).__name__ == 'DeclareLaunchArgument']
     assert ('port' in names) is rig
+
+
+def test_realtime_priority_reaches_every_node_and_a_bad_one_is_named(
+        launching: types.ModuleType) -> None:
+    for rig in (False, True):
+        nodes = _nodes(_resolve(launching.launch_description(rig), realtime_priority='40'))
+        assert nodes and all(n.kwargs['parameters'][-1]['realtime.priority'] == 40
+                             for n in nodes.values())
+    with pytest.raises(ValueError, match=r"realtime_priority = '99' must be a whole number "
+                                         r'0-98'):
+        _resolve(launching.launch_description(False), realtime_priority='99')

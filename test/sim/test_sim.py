@@ -107,6 +107,28 @@ def test_cycles_are_in_time_late_superseded_missed_or_unsolicited() -> None:
     assert cycles.window() == (2, 4) and cycles.window() == (0, 0)
 
 
+def test_gaps_are_missed_cycles_in_a_row_counted_once_at_each_length() -> None:
+    cycles = CycleCounter(memory=4)
+    pattern = [1] * 3 + [0] * 4 + [1] + [0] * 5 + [1] + [0] * 22 + [1]  # 4, 5 and 22 missed
+    for k, applied in enumerate(pattern):
+        cycles.sample(k)
+        cycles.cycle(k if applied else None, k, received=applied)
+    cycles.cycle(999, 0, received=1)  # a command that answers no sample: missed, too
+    st = cycles.statistics()
+    assert (st['longest_gap'], st['gaps_5'], st['gaps_20']) == (22, 2, 1)
+    assert st['missed'] == 4 + 5 + 22 + 1
+    assert 'longest gap 22 cycles, 2 of >= 5, 1 of >= 20' in cycles.summary(36, True, 0)
+
+
+def test_the_largest_latency_is_kept() -> None:
+    cycles = CycleCounter(memory=4)
+    assert math.isnan(cycles.statistics()['latency_max_ms'])
+    for stamp, latency_ns in ((10, 300_000), (20, 7_250_000), (30, 400_000)):
+        cycles.sample(stamp)
+        cycles.reply_arrived(stamp, stamp + latency_ns)
+    assert cycles.statistics()['latency_max_ms'] == pytest.approx(7.25)
+
+
 def test_cycles_forget_samples_beyond_their_memory() -> None:
     cycles = CycleCounter(memory=3)
     for stamp in range(1, 6):

@@ -10,6 +10,8 @@
 - :class:`DirectionCheck`: the calibrated cart position moves the way, and about as far
   as, the steps issued say; a wrong ``encoder.cart_sign`` (or a reversed driver) shows
   within a few millimetres instead of as a cart running away.
+- :class:`LostStepsCheck`: the cart follows the device's own steps since the ARM, like
+  with like: both latched by the device at the same tick, the position calibrated.
 - :class:`RateTracker`: the rate sent keeps the device on the stepper driver's microstep
   totals when commands miss their tick, as the simulated rig follows the totals exactly.
 """
@@ -29,6 +31,12 @@ RATE_TOLERANCE = 1e-9
 """Relative slack on the host's step-rate limit (a rate computed at exactly v_max)."""
 RATIO_LOW, RATIO_HIGH = 0.5, 2.0
 """Cart encoder travel over steps travel outside this range is a fault."""
+LOST_STEPS_M = 0.002
+"""The cart this far from where the device's steps since the ARM put it: steps were lost
+(well above a count of quantisation and a belt's give under the acceleration limit)."""
+JUMP_SLACK_M = 1e-3
+"""A position that moves this much more than the steps allow between two samples was
+re-zeroed (a calibration service), not moved."""
 
 
 def device_limits(config: Config) -> Configure:
@@ -166,7 +174,7 @@ class DirectionCheck:
         last = self._last
         self._last = (position_m, steps)
         if last is not None and abs(position_m - last[0]) > (
-                abs(steps - last[1]) * self.m_per_step + 1e-3):
+                abs(steps - last[1]) * self.m_per_step + JUMP_SLACK_M):
             self._start = None
         if self._start is None:
             self._start = (position_m, steps)
@@ -188,6 +196,64 @@ class DirectionCheck:
                     f'stepper.microsteps_per_m or encoder.cart_counts_per_m is wrong')
         self.windows += 1
         return None
+
+
+class LostStepsCheck:
+    """The calibrated cart position against the device's own steps since the ARM.
+
+    Like with like: ``steps_total`` and the cart counts are latched by the device at the
+    same tick, and the position is those counts through the calibration (``encoder.*``:
+    counts per metre, sign, zero), so each step moves it by 1 / ``microsteps_per_m``.
+    The first pair after an ARM fixes the offset between the two; a cart that differs from
+    offset + steps by more than ``tolerance_m`` lost steps (or a resolution is wrong). The
+    report names the difference, and the offset moves to it, so that the next report is
+    of steps lost since. A position that jumps by more than the steps allow between two
+    samples was re-zeroed by a calibration service: a new offset, no report. The
+    stepper driver's own plan is no part of it: the device runs its own limits, ramps and
+    timeouts, and the cart follows what the device issued, not what was planned.
+
+    Parameters
+    ----------
+    microsteps_per_m : float
+    tolerance_m : float
+    """
+
+    def __init__(self, microsteps_per_m: float, tolerance_m: float = LOST_STEPS_M) -> None:
+        self.m_per_step = 1.0 / microsteps_per_m
+        self.tolerance_m = tolerance_m
+        self.error_m = 0.0
+        """The latest difference, cart - (offset + steps) (m)."""
+        self.reports = 0
+        self._offset_m: float | None = None
+        self._last: tuple[float, int] | None = None
+
+    def restart(self) -> None:
+        """The device was armed again (or its outputs were off): the next pair is the offset."""
+        self._offset_m = self._last = None
+        self.error_m = 0.0
+
+    def sample(self, position_m: float, steps: int) -> str | None:
+        """One matched pair (m, device steps); why steps look lost, else None."""
+        last = self._last
+        self._last = (position_m, steps)
+        if last is not None and abs(position_m - last[0]) > (
+                abs(steps - last[1]) * self.m_per_step + JUMP_SLACK_M):
+            self._offset_m = None
+        by_steps = steps * self.m_per_step
+        if self._offset_m is None:
+            self._offset_m = position_m - by_steps
+            self.error_m = 0.0
+            return None
+        error = position_m - (self._offset_m + by_steps)
+        self.error_m = error
+        if abs(error) <= self.tolerance_m:
+            return None
+        self._offset_m += error
+        self.reports += 1
+        return (f"lost steps: the cart is {error * 1e3:+.1f} mm from where the device's "
+                f'steps since the ARM put it (encoder.cart_counts_per_m and '
+                f'stepper.microsteps_per_m as calibrated; more than '
+                f'{self.tolerance_m * 1e3:g} mm)')
 
 
 class RateTracker:
@@ -246,7 +312,7 @@ class RateTracker:
         error = planned + self.offset - predicted
         self.error_steps = error
         if abs(error) > self.REFERENCE_STEPS:
-            self.offset += error
+            self.offset -= error  # the offset that makes this error 0: followed from here
             self.rereferenced += 1
             return rate_hz
         if abs(error) <= self.DEADBAND_STEPS:

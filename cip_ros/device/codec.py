@@ -231,6 +231,18 @@ _STATE_UNPACK = _STATE_LAYOUT.unpacker.unpack
 _STATE_MAKE = _STATE_LAYOUT.cls._make
 
 
+class FastLayout(NamedTuple):
+    """One type's payload size, unpacker and constructor, for a receiver's own fast path."""
+
+    size: int
+    unpack: Callable[[bytes], tuple[object, ...]]
+    make: Callable[[tuple[object, ...]], Message]
+
+
+STATE_FAST = FastLayout(_STATE_SIZE, _STATE_UNPACK, _STATE_MAKE)
+"""The STATE's layout: a receiver that has checked the CRC decodes the 1 kHz stream with it."""
+
+
 def payload_size(message_type: MessageType) -> int:
     """Payload length of a message type (bytes)."""
     return _BY_TYPE[message_type].packer.size

@@ -9,6 +9,14 @@ device), a silent device (no STATE for ``stale_after_ms``) and a CRC storm (at l
 ``storm_errors`` bad frames within ``storm_window_ms``) are reported as
 :class:`LinkEvent` items in the same stream, in order with the messages.
 
+Every frame the link drops is counted under its reason (:data:`DROP_REASONS`), and the
+first drop of each reason is reported as a ``dropped`` event: the frames that fail the
+decoding order (spec 2) and, once the CRC has passed and the header can be trusted, the
+device frames that break its sequence (spec 7.4): a duplicate, a reordered frame, a
+STATE whose ``t_us`` is earlier than the previous one. Frames never seen are counted as
+lost from the gaps they leave. A sequence that starts again near 0 is reported as a
+``restart`` event before its first frame (a device reset, if that frame has POWER_ON).
+
 ``send`` numbers every frame with the link's own sequence counter (one per direction,
 as the protocol says) and returns the number and the host time of the write, which a
 caller needs to match the ACK or NAK and to feed the clock mapping.
@@ -27,31 +35,44 @@ from typing import Any, NamedTuple
 
 import serial  # type: ignore[import-untyped]
 
-from cip_ros.device.codec import decode, encode, FrameBuffer
+from cip_ros.device.codec import decode_payload, encode, FrameBuffer, STATE_FAST, unframe
 from cip_ros.device.errors import (
     CrcError,
     FieldError,
-    FramingError,
     LengthError,
     LinkError,
     ProtocolError,
     UnknownTypeError,
     VersionError,
 )
-from cip_ros.device.protocol import Message, PROTOCOL_VERSION, State, wrap_u32
+from cip_ros.device.protocol import (
+    diff_u32,
+    MAX_ENCODED_BYTES,
+    Message,
+    PROTOCOL_VERSION,
+    State,
+    wrap_u32,
+)
 from cip_ros.device.sequence import SequenceTracker
 
 ClockNs = Callable[[], int]
 READ_CHUNK = 65536
 """Most bytes one read of the port's descriptor takes (a STATE frame is 47)."""
 _LOG = logging.getLogger(__name__)
+RESTART_BELOW = 1000
+"""A device sequence that jumps back to below this (1 s of STATEs) starts again (7.4)."""
+DROP_REASONS = ('framing', 'too_long', 'crc', 'version', 'unknown_type', 'length', 'field',
+                'duplicate', 'reordered', 'time_reversed')
+"""Why the link drops a frame, in the decoding order (spec 2) and then the sequence (7.4)."""
 
 
 class LinkEvent(NamedTuple):
     """Something the reader thread noticed about the link itself."""
 
     kind: str
-    """``lost`` (the thread ends), ``stale``, ``resumed``, ``crc_storm``, ``version``."""
+    """``lost`` (the thread ends), ``stale``, ``resumed``, ``crc_storm``, ``version``,
+    ``dropped`` (the first frame dropped for a reason), ``restart`` (the device's
+    sequence started again)."""
     detail: str
 
 
@@ -84,12 +105,25 @@ class LinkCounters(NamedTuple):
     callback_errors: int
     tx_dropped: int
     """Frames not written (whole or in part) because the transmit buffer was full."""
+    time_reversed: int
+    """STATEs dropped because their ``t_us`` was earlier than the previous STATE's."""
+    seq_restarts: int
+    """Times the device's sequence started again near 0."""
 
     @property
     def bad_frames(self) -> int:
         """Frames refused by the decoder, of every class."""
         return (self.crc_errors + self.framing_errors + self.version_errors +
                 self.unknown_types + self.length_errors + self.field_errors + self.overlong)
+
+    def dropped(self) -> dict[str, int]:
+        """Frames dropped, by reason (:data:`DROP_REASONS`), and ``gap``: frames never seen."""
+        return {'framing': self.framing_errors, 'too_long': self.overlong,
+                'crc': self.crc_errors, 'version': self.version_errors,
+                'unknown_type': self.unknown_types, 'length': self.length_errors,
+                'field': self.field_errors, 'duplicate': self.duplicates,
+                'reordered': self.reordered, 'time_reversed': self.time_reversed,
+                'gap': self.frames_lost}
 
 
 class Sent(NamedTuple):
@@ -138,7 +172,7 @@ class SerialLink:
     def __init__(self, port: str, *, baudrate: int = 1_000_000,
                  clock_ns: ClockNs = time.monotonic_ns,
                  on_item: Callable[[int, Message | LinkEvent], None] | None = None,
-                 queue_size: int = 8192, stale_after_ms: float = 50.0,
+                 queue_size: int = 8192, stale_after_ms: float = 100.0,
                  storm_errors: int = 20, storm_window_ms: float = 100.0,
                  read_timeout_s: float = 0.005, write_timeout_s: float = 0.05,
                  version: int = PROTOCOL_VERSION,
@@ -175,9 +209,12 @@ class SerialLink:
         self._crc = self._framing = self._version_err = self._unknown = 0
         self._length = self._field = self._queue_dropped = 0
         self._frames_tx = self._bytes_tx = self._write_errors = self._callback_errors = 0
-        self._tx_dropped = 0
+        self._tx_dropped = self._time_reversed = 0
         self._buffer = FrameBuffer()
-        self._sequence = SequenceTracker()
+        self._overlong_seen = 0
+        self._sequence = SequenceTracker(RESTART_BELOW)
+        self._last_t_us: int | None = None
+        self._reported_drops: set[str] = set()
         self._error_times: deque[int] = deque()
         self._storm = False
         self._last_state_ns = 0
@@ -272,6 +309,17 @@ class SerialLink:
             self._tx_seq = wrap_u32(seq + 1)
             self._frames_tx += 1
         return Sent(seq, sent_ns)
+
+    def send_raw(self, data: bytes) -> int:
+        """Write bytes as they are (a conformance check's malformed frames); the host time.
+
+        Raises
+        ------
+        LinkError
+            The port is closed, or the write failed.
+        """
+        with self._write_lock:
+            return self._write_raw(data)
 
     def _write_raw(self, data: bytes) -> int:
         port = self._serial
@@ -373,7 +421,12 @@ class SerialLink:
                 break
             if data:
                 self._bytes_rx += len(data)
-                for frame in self._buffer.feed(data):
+                frames = self._buffer.feed(data)
+                while self._overlong_seen < self._buffer.overlong:
+                    self._overlong_seen += 1
+                    self._bad_frame(now, 'too_long', 'a frame reached '
+                                    f'{MAX_ENCODED_BYTES + 1} bytes without a delimiter')
+                for frame in frames:
                     self._frame(now, frame)
             self._watch(now)
         with self._ready:
@@ -403,35 +456,71 @@ class SerialLink:
 
     def _frame(self, now: int, frame: bytes) -> None:
         try:
-            message = decode(frame, version=self._version)
-        except ProtocolError as err:
-            self._bad_frame(now, err)
+            payload = unframe(frame)
+        except ProtocolError as err:  # steps 1-3: nothing in it can be trusted, not its seq
+            self._bad_frame(now, 'crc' if isinstance(err, CrcError) else 'framing', str(err))
             return
-        self._frames_rx += 1
-        self._sequence.update(message.seq)
+        # The CRC passed: the header (bytes 0-5 in every version) names the frame (spec 2).
+        seq = int.from_bytes(payload[2:6], 'little')
+        sequence = self._sequence
+        previous = sequence.last
+        sequence.update(seq)
+        kind = sequence.kind
+        if kind is SequenceTracker.DUPLICATE or kind is SequenceTracker.REORDERED:
+            self._drop(now, kind, f'a {kind} device frame (seq {seq}, newest {previous})')
+            return
+        if kind is SequenceTracker.RESTART:
+            self._last_t_us = None
+            self._emit(now, LinkEvent('restart', f'the device sequence went back from '
+                                      f'{previous} to {seq}'))
+        try:
+            if payload[0] == self._version and payload[1] == 0x81 and \
+                    len(payload) == STATE_FAST.size:
+                message: Message = STATE_FAST.make(STATE_FAST.unpack(payload))
+            else:
+                message = decode_payload(payload, version=self._version)
+        except ProtocolError as err:
+            self._bad_frame(now, _reason(err), str(err))
+            if isinstance(err, VersionError) and self._version_err == 1:
+                self._emit(now, LinkEvent('version', str(err)))
+            return
         if type(message) is State:
+            last_t = self._last_t_us
+            if last_t is not None and diff_u32(message.t_us, last_t) < 0:
+                self._time_reversed += 1
+                self._drop(now, 'time_reversed', f'STATE seq {seq} has t_us {message.t_us}, '
+                           f'{diff_u32(last_t, message.t_us)} us before the previous STATE')
+                return
+            self._last_t_us = message.t_us
             self._states_rx += 1
             self._last_state_ns = now
             if self._stale:
                 self._stale = False
                 self._emit(now, LinkEvent('resumed', 'STATE frames arrive again'))
+        self._frames_rx += 1
         self._emit(now, message)
 
-    def _bad_frame(self, now: int, err: ProtocolError) -> None:
-        if isinstance(err, CrcError):
+    def _drop(self, now: int, reason: str, detail: str) -> None:
+        """A dropped frame, reported once per reason (the counters count every one)."""
+        if reason not in self._reported_drops:
+            self._reported_drops.add(reason)
+            self._emit(now, LinkEvent('dropped', f'{reason}: {detail}; further ones are '
+                                      f'only counted'))
+
+    def _bad_frame(self, now: int, reason: str, detail: str) -> None:
+        if reason == 'crc':
             self._crc += 1
-        elif isinstance(err, FramingError):
+        elif reason == 'framing':
             self._framing += 1
-        elif isinstance(err, VersionError):
+        elif reason == 'version':
             self._version_err += 1
-            if self._version_err == 1:
-                self._emit(now, LinkEvent('version', str(err)))
-        elif isinstance(err, UnknownTypeError):
+        elif reason == 'unknown_type':
             self._unknown += 1
-        elif isinstance(err, LengthError):
+        elif reason == 'length':
             self._length += 1
-        elif isinstance(err, FieldError):
+        elif reason == 'field':
             self._field += 1
+        self._drop(now, reason, detail)
         times = self._error_times
         times.append(now)
         while times and now - times[0] > self._storm_ns:
@@ -439,7 +528,7 @@ class SerialLink:
         if len(times) >= self._storm_errors and not self._storm:
             self._storm = True
             self._emit(now, LinkEvent('crc_storm', f'{len(times)} bad frames within '
-                                      f'{self._storm_ns / 1e6:g} ms, last: {err}'))
+                                      f'{self._storm_ns / 1e6:g} ms, last: {detail}'))
 
     def _watch(self, now: int) -> None:
         if self._storm:
@@ -461,4 +550,18 @@ class SerialLink:
             self._version_err, self._unknown, self._length, self._field,
             self._buffer.overlong, self._buffer.stale_partials, seq.gaps, seq.lost,
             seq.duplicates, seq.reordered, self._queue_dropped, self._frames_tx,
-            self._bytes_tx, self._write_errors, self._callback_errors, self._tx_dropped)
+            self._bytes_tx, self._write_errors, self._callback_errors, self._tx_dropped,
+            self._time_reversed, seq.restarts)
+
+
+def _reason(err: ProtocolError) -> str:
+    """The drop reason of a frame that failed a step after the CRC (spec 2, steps 4-7)."""
+    if isinstance(err, VersionError):
+        return 'version'
+    if isinstance(err, UnknownTypeError):
+        return 'unknown_type'
+    if isinstance(err, LengthError):
+        return 'length'
+    if isinstance(err, FieldError):
+        return 'field'
+    return 'framing'

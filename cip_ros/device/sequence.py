@@ -52,16 +52,24 @@ class Unwrapper:
         self.value = 0
 
 
+REORDER_WINDOW = 16
+"""A frame at most this far behind the newest is reordered, not a sequence started again."""
+
+
 class SequenceTracker:
     """Counts gaps, duplicates and reordering in one direction's sequence numbers.
 
     The difference ``d = seq - last`` is taken modulo 2^32 as a signed number:
     ``d == 1`` is the next frame, ``d > 1`` a gap of ``d - 1`` lost frames, ``d == 0`` a
     duplicate, ``d < 0`` a frame older than the newest (reordered or replayed), which
-    does not move the newest. A device restart shows as a jump back to a small
-    number: ``restarted`` tells a caller that the sequence went back to below
-    ``restart_below`` from far above.
+    does not move the newest (spec 7.4). A device restart shows as a jump back to a small
+    number: a sequence that goes back to below ``restart_below`` from more than
+    REORDER_WINDOW (or ``restart_below``, if smaller) above is counted in ``restarts``.
+    :attr:`kind` names what the last update was.
     """
+
+    FIRST, NEXT, GAP, DUPLICATE, REORDERED, RESTART = (
+        'first', 'next', 'gap', 'duplicate', 'reordered', 'restart')
 
     def __init__(self, restart_below: int = 16) -> None:
         self.restart_below = restart_below
@@ -72,6 +80,8 @@ class SequenceTracker:
         self.duplicates = 0
         self.reordered = 0
         self.restarts = 0
+        self.kind = self.FIRST
+        """What the last update was: one of the class's kinds."""
 
     def update(self, seq: int) -> int:
         """Take the next sequence number; return how many frames were lost before it."""
@@ -79,24 +89,31 @@ class SequenceTracker:
         last = self.last
         if last is None:
             self.last = seq
+            self.kind = self.FIRST
             return 0
         d = diff_u32(seq, last)
         if d == 1:
             self.last = seq
+            self.kind = self.NEXT
             return 0
         if d > 1:
             self.gaps += 1
             self.lost += d - 1
             self.last = seq
+            self.kind = self.GAP
             return d - 1
         if d == 0:
             self.duplicates += 1
+            self.kind = self.DUPLICATE
             return 0
-        if seq < self.restart_below and diff_u32(last, seq) > self.restart_below:
+        if seq < self.restart_below and diff_u32(last, seq) > min(self.restart_below,
+                                                                   REORDER_WINDOW):
             self.restarts += 1
             self.last = seq
+            self.kind = self.RESTART
             return 0
         self.reordered += 1
+        self.kind = self.REORDERED
         return 0
 
     def reset(self) -> None:

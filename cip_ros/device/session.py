@@ -22,9 +22,17 @@ queue themselves. No state is shared with the reader thread but the queue.
 - ``disarm``: DISARM, then wait for a STATE with the outputs off.
 
 A lost device (read error, no STATE for ``rig.lost_after_s``, a CRC storm, another
-protocol version), a driver fault, an end stop hit or a device restart while streaming
-set :attr:`failure`; the caller then takes its error path. The cart stops on the
-device's own command timeout whatever the host does.
+protocol version), a driver fault or an end stop hit while streaming set
+:attr:`failure`; the caller then takes its error path. The cart stops on the device's
+own command timeout whatever the host does.
+
+A device reset (its sequence back near 0 with POWER_ON, spec 7.4) is not a failure: the
+device boots disarmed and unconfigured, so the session stops streaming and sets
+:attr:`reset`; the caller then runs the handshake again (:meth:`reconnect`, spec 7.1)
+and leaves arming to the operator. Every frame the link drops is counted by its reason
+and the first of each is logged; the status bits of 7.3 (the device's limits acted, a
+COMMAND arrived expired) are counted, logged once per ARM and warned about, not stopped
+on: the device has already enforced its limit.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from cip_ros.device.checks import (
     device_limits,
     DirectionCheck,
     firmware_text,
+    LostStepsCheck,
     RateTracker,
 )
 from cip_ros.device.clock import DeviceClock
@@ -85,11 +94,26 @@ COMMANDS_KEPT = 256
 LOOP_FLAGS = (Status.RATE_LIMITED, Status.ACCEL_LIMITED, Status.DIRECTION_BLOCKED,
               Status.COMMAND_STALE, Status.LATE_TICK)
 """Status bits counted as faults of the loop (spec 7.3) or of the device's timing."""
+LOOP_FLAG_MEANINGS = {
+    'RATE_LIMITED': "the device clamped a rate: the host's rate limit is above the device's",
+    'ACCEL_LIMITED': "the device limited a rate change: the host's acceleration limit is "
+                     "above the device's",
+    'DIRECTION_BLOCKED': 'the loop commanded towards an active end stop',
+    'COMMAND_STALE': 'a COMMAND reached the device after it had expired: the host answers '
+                     'too late',
+    'LATE_TICK': "the device started a tick late (its own timing, not the loop's)"}
+"""What each status bit of LOOP_FLAGS says about the loop, for its log line (spec 7.3)."""
 STOPPED_STATUS = Status.END_STOP_NEG | Status.END_STOP_POS | Status.DRIVER_FAULT
 WARN_COUNTERS = ('commands_refused', 'commands_not_armed', 'device_timeouts', 'RATE_LIMITED',
-                 'ACCEL_LIMITED', 'DIRECTION_BLOCKED', 'COMMAND_STALE')
+                 'ACCEL_LIMITED', 'DIRECTION_BLOCKED', 'COMMAND_STALE', 'lost_steps',
+                 'device_resets', 'dropped_unknown_type', 'dropped_duplicate',
+                 'dropped_reordered', 'dropped_time_reversed')
 """Counters whose growth between two reports is a warning (the device's LATE_TICK is
-counted and reported, but it is the device's timing, not the loop's)."""
+counted and reported, but it is the device's timing, not the loop's; CRC and framing
+errors are the line's noise, which the counters and the storm watch cover)."""
+DEVICE_BUG_DROPS = frozenset({'unknown_type', 'duplicate', 'reordered', 'time_reversed',
+                              'version', 'length', 'field'})
+"""Drop reasons that a healthy device and line never cause: logged as warnings."""
 # Plain ints for the per-STATE path: ``int & IntFlag`` builds a flag object each time,
 # a few microseconds per test on a 1 kHz stream.
 _CONFIGURED = int(Status.CONFIGURED)
@@ -197,6 +221,7 @@ class RigSession:
                                         config.rig.direction_check_m)
         self.tracker = RateTracker(config.stepper.microsteps_per_m,
                                    config.stepper.max_acceleration_m_s2, TICK_US * 1e-6)
+        self.steps_check = LostStepsCheck(config.stepper.microsteps_per_m)
         self.latency = LatencyWindow()
         self.events: deque[tuple[int, str]] = deque(maxlen=64)
         """(logging level, text) of what happened, for the node to log."""
@@ -217,8 +242,14 @@ class RigSession:
         self.counters = dict.fromkeys((
             'commands_sent', 'commands_applied', 'commands_refused', 'commands_not_armed',
             'commands_duplicate', 'arms', 'rearms', 'arm_refusals', 'device_timeouts',
-            'idle_timeouts', 'rx_errors', 'commands_dropped', 'states'), 0)
+            'idle_timeouts', 'rx_errors', 'commands_dropped', 'states', 'lost_steps',
+            'device_resets'), 0)
         self.flag_counts = {f.name: 0 for f in LOOP_FLAGS if f.name}
+        self._flags_logged = 0  # LOOP_FLAGS bits logged since the last ARM
+        self.reset: str | None = None
+        """Set when the device reset (spec 7.4): the caller runs :meth:`reconnect`."""
+        self._restarted = False  # the link saw the device's sequence start again
+        self._rereferenced = 0
         self._reported: dict[str, int] = {}
         self._device_rx_errors: int | None = None
         self._device_dropped: int | None = None
@@ -244,26 +275,53 @@ class RigSession:
         except LinkError as err:
             raise DeviceError(f'rig.port = {rig.port}: {err}') from err
         try:
-            reply = self._request(Identify(0), 'an IDENTITY')
-            if not isinstance(reply, Identity):
-                raise DeviceError(f'the device answered IDENTIFY with {self._reply_text(reply)}')
-            check_identity(reply, self.config, self.limits)
-            self.identity = reply
-            reply = self._request(self.limits, 'the answer to CONFIG')
-            if not isinstance(reply, Ack):
-                raise DeviceError(f'the device refused CONFIG {tuple(self.limits[1:])}: '
-                                  f'{self._reply_text(reply)}')
-            self._wait(lambda: self.state is not None and bool(
-                self.state.status & Status.CONFIGURED), 'a STATE with CONFIGURED set')
+            identity = self._handshake()
         except DeviceError:
             self.close()
             raise
-        state, identity = self.state, self.identity
-        assert state is not None and identity is not None
+        state = self.state
+        assert state is not None
         if state.faults:
             self.events.append((logging.INFO, f'device faults latched before this session: '
                                               f'{flag_names(state.faults, Fault)}'))
         return identity
+
+    def _handshake(self) -> Identity:
+        """Steps 3-5 of spec 7.1: IDENTIFY, check, CONFIG, a CONFIGURED STATE."""
+        reply = self._request(Identify(0), 'an IDENTITY')
+        if not isinstance(reply, Identity):
+            raise DeviceError(f'the device answered IDENTIFY with {self._reply_text(reply)}')
+        check_identity(reply, self.config, self.limits)
+        self.identity = identity = reply
+        reply = self._request(self.limits, 'the answer to CONFIG')
+        if not isinstance(reply, Ack):
+            raise DeviceError(f'the device refused CONFIG {tuple(self.limits[1:])}: '
+                              f'{self._reply_text(reply)}')
+        after = self.state_rx_ns
+        self._wait(lambda: self.state is not None and self.state_rx_ns > after and bool(
+            self.state.status & Status.CONFIGURED), 'a STATE with CONFIGURED set')
+        return identity
+
+    def reconnect(self) -> tuple[bool, str]:
+        """After a device reset: spec 7.1 again on the open port; (done, what it left).
+
+        A lone delimiter ends whatever partial frame the device holds, then IDENTIFY, the
+        checks and CONFIG as at configure. The device stays disarmed: arming again is the
+        operator's act, and its encoders count from a new zero, so the calibration's cart
+        and pendulum zeros no longer hold.
+        """
+        reset = self.reset
+        try:
+            self.link.send_raw(b'\x00')
+            identity = self._handshake()
+        except (LinkError, DeviceError) as err:
+            return False, f'handshake after a device reset: {err}'
+        self.reset = None
+        outcome = (f'handshake again after {reset}: {identity.firmware_id} '
+                   f'{firmware_text(identity)} configured, disarmed; the encoder zeros '
+                   f'moved with the reset: calibrate, then activate to arm again')
+        self.events.append((logging.WARNING, outcome))
+        return True, outcome
 
     def arm(self) -> None:
         """ARM on a fresh, fault-free STATE; raise DeviceError when refused."""
@@ -416,6 +474,13 @@ class RigSession:
         elif event.kind == 'version':
             self._fail(f'the device speaks another protocol version: {event.detail} '
                        f'(rig.protocol_version = {rig.protocol_version})')
+        elif event.kind == 'restart':
+            self._restarted = True
+        elif event.kind == 'dropped':
+            reason = event.detail.split(':', 1)[0]
+            level = logging.WARNING if reason in DEVICE_BUG_DROPS else logging.INFO
+            self.events.append((level, f'the link dropped a frame, counted in '
+                                       f'dropped_{reason}: {event.detail}'))
 
     def _on_reply(self, rx_ns: int, reply: Ack | Nak | Identity) -> None:
         seq = reply.request_seq
@@ -438,17 +503,52 @@ class RigSession:
     def _armed(self, rearm: bool) -> None:
         self.counters['rearms' if rearm else 'arms'] += 1
         self._applied_since_arm = 0
+        self._flags_logged = 0
         self.checks.restart()
         self.tracker.restart()
+        self.steps_check.restart()
         self._last_command = None
+
+    def _device_reset(self, s: State) -> None:
+        """The device booted again (spec 7.4): forget its old counts, clock and commands."""
+        self.counters['device_resets'] += 1
+        self.reset = (f'the device reset (STATE seq {s.seq}, faults '
+                      f'{flag_names(s.faults, Fault)}): it is disarmed and unconfigured')
+        self.streaming = False
+        self.events.append((logging.WARNING, f'{self.reset}; the loop stops, the bridge runs '
+                                             f'spec 7.1 again'))
+        for unwrapper in (self._cart, self._pendulum, self._steps):
+            unwrapper.reset()
+        self.clock.reset()
+        self._samples.clear()
+        self._sent.clear()
+        self._requests.clear()
+        self._arming = None
+        self._last_command = None
+        self._device_rx_errors = self._device_dropped = None
+        self.checks.restart()
+        self.tracker.restart()
+        self.direction.restart()
+        self.steps_check.restart()
 
     def _on_state(self, rx_ns: int, s: State) -> Sample | None:
         """A STATE: the clock, the counters, mode and faults, latency, the sample."""
         previous = self.state
-        if previous is not None and self.identity is not None and self.failure is None and (
-                previous.status & _CONFIGURED and not s.status & _CONFIGURED):
-            self._fail(f'the device restarted (STATE seq {s.seq}, faults '
-                       f'{flag_names(s.faults, Fault)}): configure it again')
+        # A reset within its first frames may not jump back far enough for the link to
+        # see it; its STATE still says POWER_ON and no CONFIG.
+        forgot = previous is not None and bool(previous.status & _CONFIGURED) and \
+            not s.status & _CONFIGURED
+        if self._restarted or forgot:
+            self._restarted = False
+            if s.faults & Fault.POWER_ON:
+                self._device_reset(s)
+                previous = None
+            elif forgot:
+                self._fail(f'the device lost its CONFIG without a reset (STATE seq {s.seq}, '
+                           f'faults {flag_names(s.faults, Fault)}): configure it again')
+            else:
+                self._fail(f'the device sequence started again at STATE seq {s.seq} without '
+                           f'POWER_ON: not a reset (spec 7.4), the stream cannot be trusted')
         self.state, self.state_rx_ns = s, rx_ns
         self.counters['states'] += 1
         self.clock.add_device_to_host(s.t_us, rx_ns)
@@ -466,6 +566,7 @@ class RigSession:
             self._applied_since_arm += 1
         if not s.status & _OUTPUTS_ENABLED:
             self.direction.restart()
+            self.steps_check.restart()
         # Device time -> the link's monotonic clock -> the wall clock the loop stamps on;
         # never later than the frame's arrival, always after the previous sample.
         wall = time.time_ns() - time.monotonic_ns()
@@ -488,6 +589,13 @@ class RigSession:
             for flag in LOOP_FLAGS:
                 if status & flag and flag.name:
                     self.flag_counts[flag.name] += 1
+                    if not self._flags_logged & flag:
+                        self._flags_logged |= flag
+                        self.events.append((
+                            logging.INFO if flag == Status.LATE_TICK else logging.WARNING,
+                            f'STATE seq {s.seq} shows {flag.name}: '
+                            f'{LOOP_FLAG_MEANINGS[flag.name]} (counted; logged once per '
+                            f'ARM)'))
 
     def _mode_change(self, previous: State, s: State) -> None:
         new = s.faults & ~previous.faults
@@ -564,6 +672,12 @@ class RigSession:
         rate = round(1000.0 * self.tracker.rate_hz(
             rate_hz, total_microsteps, diff_u32(state.t_us, sample.t_us) // TICK_US,
             self._steps.value, state.rate_millisteps_s))
+        if self.tracker.rereferenced != self._rereferenced:
+            self._rereferenced = self.tracker.rereferenced
+            self.events.append((logging.INFO, f"the device ran {self.tracker.error_steps:+.0f} "
+                                              f"steps from the stepper driver's totals (a host "
+                                              f'stall while it held a rate): the totals are '
+                                              f'followed from here; no step was lost'))
         timeout_us = self.limits.command_timeout_us
         try:
             sent = self.link.send(Command(0, rate, wrap_u32(sample.t_us + timeout_us),
@@ -610,6 +724,10 @@ class RigSession:
         sample = self._latched(stamp_ns)
         if sample is None or not self.streaming:
             return None
+        lost = self.steps_check.sample(position_m, sample.steps)
+        if lost is not None:
+            self.counters['lost_steps'] += 1
+            self.events.append((logging.WARNING, lost))
         reason = self.direction.sample(position_m, sample.steps)
         if reason is not None:
             self._fail(reason)
@@ -617,9 +735,13 @@ class RigSession:
 
     # -- diagnostics ---------------------------------------------------------------
 
+    def _drops(self) -> dict[str, int]:
+        return {f'dropped_{k}': v for k, v in self.link.counters().dropped().items()
+                if k != 'gap'}
+
     def grown(self) -> list[str]:
         """The warning counters that grew since the last call."""
-        current = {**self.counters, **self.flag_counts}
+        current = {**self.counters, **self.flag_counts, **self._drops()}
         grown = [k for k in WARN_COUNTERS if current[k] > self._reported.get(k, 0)]
         self._reported = {k: current[k] for k in WARN_COUNTERS}
         return grown
@@ -643,11 +765,16 @@ class RigSession:
             ('device_faults', flag_names(state.faults, Fault) if state else 'n/a'),
             ('device_status', flag_names(state.status, Status) if state else 'n/a'),
             ('frames_rx', link.frames_rx), ('frames_tx', link.frames_tx),
-            ('crc_errors', link.crc_errors), ('framing_errors', link.framing_errors),
+            # A too-long frame is a framing error of its own kind (spec 2).
+            ('crc_errors', link.crc_errors),
+            ('framing_errors', link.framing_errors + link.overlong),
+            *((f'dropped_{k}', v) for k, v in link.dropped().items() if k != 'gap'),
             ('frames_tx_dropped', link.tx_dropped),
             ('seq_gaps', link.seq_gaps), ('frames_lost', link.frames_lost),
+            ('seq_restarts', link.seq_restarts),
             *self.counters.items(), *self.flag_counts.items(),
             ('direction_checks_passed', self.direction.windows),
+            ('steps_error_mm', self.steps_check.error_m * 1e3),
             ('position_error_steps', self.tracker.error_steps),
             ('position_rereferenced', self.tracker.rereferenced),
             *self.latency.values()]

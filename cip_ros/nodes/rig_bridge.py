@@ -3,23 +3,18 @@
 It publishes ``encoder/counts`` (raw counts, unwrapped, stamped with the sample's latch
 time on the host's wall clock) for each STATE and sends one COMMAND for each
 ``stepper/command``. The session is ROS-free (``cip_ros.device.session.RigSession``,
-docs/rig.md); this node maps it to transitions:
-
-- configure: open ``rig.port`` exclusively, IDENTIFY, refuse a device of another
-  protocol version, tick or resolution (FAILURE, the reason logged and on /diagnostics),
-  CONFIG with the limits of ``stepper.*`` and ``rig.command_timeout_s``;
-- activate: ARM on a fresh, fault-free STATE (FAILURE on a faulted device), then stream;
-- deactivate: DISARM and wait for a STATE with the outputs off; cleanup: close the port;
-- shutdown and the error path: DISARM without waiting, close the port.
-
-A lost device, a driver fault, an end stop, a device restart or a cart that moves
-against the steps (``encoder.cart_sign``, ``rig.direction_check_m``) while configured
-takes the error path (the transition out returns ERROR, ``on_error`` closes the port:
-unconfigured) and says so on /diagnostics; the cart stops on the device's own command
-timeout. Frames come from the serial link's reader thread: ``rig.handoff: task`` hands
-each burst to the executor as a task, ``timer`` drains them at the sample rate.
-
+docs/rig.md); this node maps it to transitions: configure opens ``rig.port``, IDENTIFY,
+checks, CONFIG (FAILURE on a device of another version, tick or resolution); activate
+ARMs on a fresh, fault-free STATE, then streams; deactivate DISARMs and waits for the
+outputs off; cleanup closes the port; shutdown and the error path DISARM without waiting.
 Real time only: ``mode: lockstep`` is refused (a rig has no /clock).
+
+A lost device, a driver fault, an end stop or a cart that moves against the steps
+(``encoder.cart_sign``, ``rig.direction_check_m``) while configured takes the error path
+(the transition out returns ERROR, ``on_error`` closes the port: unconfigured) and says
+so on /diagnostics; the cart stops on the device's own command timeout. A device reset
+(spec 7.4) stops the stream (deactivate when active), runs the handshake again (7.1) and
+leaves the bridge inactive, configured, saying so: arming again is the operator's act.
 """
 
 from __future__ import annotations
@@ -65,18 +60,17 @@ class RigBridge(CipNode, LifecycleNode):
         self.session: RigSession | None = None
         self.lifecycle = 'unconfigured'
         self.params = self.declare_config(self._prepare)  # read at every configure
-        config = self.params.config
         self.device_error: str | None = None
+        self.after_reset: str | None = None  # the last reset's outcome, until an activate
         self.finished: Future[bool] = Future()
         """Done (False) once the error path has run: a composed rig process ends then."""
         self._drain_timer: Timer | None = None
-        self._counts_out = conv.CountsOut()
-        self._stepper_in = conv.StepperIn()
-        self._positions_in = conv.PositionsIn()
+        self._counts_out, self._stepper_in, self._positions_in = (
+            conv.CountsOut(), conv.StepperIn(), conv.PositionsIn())
         self.counts_pub = self.publisher(ENCODER_COUNTS)
         self.subscribe(STEPPER_COMMAND, self._on_command, raw=True)
         self.subscribe(JOINT_POSITIONS, self._on_position, raw=True)
-        self.start_diagnostics(config.diagnostics_period_s)
+        self.start_diagnostics(self.params.config.diagnostics_period_s)
         self.every(WATCH_PERIOD_S, self._drain)
 
     @staticmethod
@@ -122,6 +116,7 @@ class RigBridge(CipNode, LifecycleNode):
             return ERROR
         session.streaming = True
         self.lifecycle = 'active'
+        self.after_reset = None
         self.get_logger().info('active: the device is armed; streaming samples and commands')
         self._log_events(session)
         return super().on_activate(state)
@@ -135,6 +130,8 @@ class RigBridge(CipNode, LifecycleNode):
         if self.device_error is not None:
             session.disarm_best_effort()
             return ERROR
+        if session.reset is not None:  # the device booted disarmed: no DISARM to wait for
+            return SUCCESS if self._reconnect(session) else ERROR
         try:
             session.disarm(wait=True)
         except DeviceError as err:
@@ -230,13 +227,24 @@ class RigBridge(CipNode, LifecycleNode):
             self._log_events(session)
         if session.failure is not None:
             self._fail(session.failure)
+        elif session.reset is not None and self.lifecycle == 'active':
+            self.trigger_deactivate()  # on_deactivate runs the handshake
+        elif session.reset is not None and self.lifecycle == 'inactive' and \
+                self.device_error is None and not self._reconnect(session):
+            self.trigger_cleanup()
+
+    def _reconnect(self, session: RigSession) -> bool:
+        """Spec 7.1 again after a device reset; False (device_error set) if it failed."""
+        ok, text = session.reconnect()
+        self.after_reset, self.device_error = (text, None) if ok else (None, text)
+        self._log_events(session)
+        self.publish_status()
+        return ok
 
     def _log_events(self, session: RigSession) -> None:
         while session.events:
             level, text = session.events.popleft()
-            if level >= logging.WARNING:
-                self.log.warning(text[:40], text)
-            else:
+            self.log.warning(text[:40], text) if level >= logging.WARNING else \
                 self.get_logger().info(text)
 
     def _on_command(self, data: bytes) -> None:
@@ -260,22 +268,21 @@ class RigBridge(CipNode, LifecycleNode):
         if session is not None and session.streaming:
             with contextlib.suppress(MessageError):  # its consumers reject and count it
                 stamp_ns, positions = self._positions_in.read(data)
-                if session.position_sample(stamp_ns, positions.cart_position_m):
-                    self._after(session)
+                session.position_sample(stamp_ns, positions.cart_position_m)
+                self._after(session)  # a direction fault, or a report of lost steps
 
-    # Diagnostics ----------------------------------------------------------------------
     def health(self) -> NodeStatus:
         """ERROR after a device error; WARN when limits acted or commands were refused."""
         session = self.session
-        values: list[tuple[str, Any]] = [('lifecycle_state', self.lifecycle)]
-        if session is not None:
-            values += session.values()
+        values: list[tuple[str, Any]] = [('lifecycle_state', self.lifecycle),
+                                         *(session.values() if session is not None else ())]
         if self.device_error is not None:
             return Health.ERROR, self.device_error, values
         if session is None:
             return Health.OK, 'unconfigured: no device', values
         if self.lifecycle != 'active':
-            return Health.OK, 'inactive: connected, the device disarmed', values
+            return (Health.WARN, f'inactive: {self.after_reset}', values) if self.after_reset \
+                else (Health.OK, 'inactive: connected, the device disarmed', values)
         mode = dict(values).get('device_mode', 'n/a')
         grown = session.grown()
         if grown:

@@ -10,7 +10,10 @@ the process exits with code 2, the reason printed, when either transition is ref
 the graph does not connect within ``CONNECT_S``. The controller arms on the first safe
 state estimate (``safety.arm_on_start``). SIGINT or SIGTERM deactivates the bridge
 (DISARM, outputs off) before the process ends; so does a device error, after the
-bridge's error path, with exit code 2.
+bridge's error path, with exit code 2. A device reset is not an error: the bridge
+deactivates, runs the handshake again and stays inactive, and the process runs on until
+the operator activates the bridge again (``ros2 lifecycle set /cip/rig_bridge activate``)
+and arms the controller (docs/rig.md).
 
     virtual_rig --hold                       # prints /dev/pts/N (or a rig's /dev/ttyACM0)
     rig_graph [--record] --ros-args --params-file config/cip_ros.yaml \
@@ -33,6 +36,7 @@ from cip_ros.graph.description import GraphArguments
 from cip_ros.graph.topics import STEPPER_COMMAND
 from cip_ros.nodes.rig_bridge import RigBridge
 from cip_ros.nodes.sim_graph import compose, DRAIN_S
+from cip_ros.ros.command_line import help_requested
 from cip_ros.ros.spin import spin_nodes, take_flag
 
 CONNECT_S = 60.0
@@ -95,6 +99,8 @@ def _transition(bridge: RigBridge, step: str, transition: Callable[[], object],
 def main(args: list[str] | None = None) -> int:
     """Run the composed rig graph (with ``--record``, and the recorder) until stopped."""
     argv = list(sys.argv if args is None else args)
+    if help_requested(argv, f'usage: rig_graph [-h] [--record] [--ros-args ...]\n\n{__doc__}'):
+        return 0
     record = take_flag(argv, '--record')
     return spin_nodes(compose(GraphArguments(sim=False, record=record)), argv,
                       until=bring_up(record), fresh_process=True)

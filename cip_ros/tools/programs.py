@@ -30,6 +30,7 @@ PROGRAMS = {
     'repair': 'cip_ros.tools.repair:main',
     'reference': 'cip_ros.tools.reference:main',
     'virtual_rig': 'cip_ros.tools.virtual_rig:main',
+    'rig_check': 'cip_ros.tools.rig_check:main',
     'rig_bridge': 'cip_ros.nodes.rig_bridge:main',
     'rig_graph': 'cip_ros.nodes.rig_graph:main',
 }

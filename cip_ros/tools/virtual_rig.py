@@ -11,10 +11,15 @@ with the host side, so that a host tested against it is tested against the spec.
 
 Faults are injected on request (``--seed`` makes them reproducible): frames dropped
 or bytes corrupted in either direction, an added delay, a stall of the transmitter, a
-disconnect, a driver fault; the IDENTITY it reports (resolutions) and the protocol
-version of its frames can be set wrong on purpose. The loop sleeps to absolute
-deadlines of ``time.monotonic_ns`` and counts its late ticks. SIGINT and SIGTERM end
-it cleanly (exit code 0); a bad option exits with code 2.
+disconnect, a driver fault, a reset, a motor that loses steps; the IDENTITY it reports
+(resolutions, tick) and the protocol version of its frames can be set wrong on purpose,
+and so can each rule ``rig_check`` checks (``--late-commands``, ``--no-timeout-ramp``,
+...: the device then breaks that rule of the specification). The loop sleeps to
+absolute deadlines of ``time.monotonic_ns`` and counts its late ticks. SIGINT and
+SIGTERM end it cleanly (exit code 0); SIGUSR2 resets the device (it boots again,
+disarmed and unconfigured, as on a watchdog reset); a bad option exits with code 2.
+With ``--control`` a hand acts on the rig through lines on stdin: ``press neg|pos``,
+``release neg|pos`` (the end-stop switches), ``driver-fault on|off``, ``reset``.
 
 A hand sets the initial conditions, as on the paper's rig: ``--hold`` keeps the
 pendulum still at its initial state until the host's first COMMAND is applied (a host
@@ -32,12 +37,14 @@ Examples
     virtual_rig --corrupt 1e-3 --drop 0.01 --seed 7 --stall 2.0,30
     virtual_rig --hold --trace /tmp/rig_trace.csv
     virtual_rig --hang --pendulum-zeroed-hanging      # kill -USR1 <pid> lifts it
+    virtual_rig --late-commands                   # rig_check must name 6.2
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 import signal
 import sys
@@ -51,7 +58,7 @@ from cip_ros.device.protocol import (
     PROTOCOL_VERSION,
 )
 from cip_ros.device.trace import HEADER as TRACE_HEADER
-from cip_ros.device.virtual.faults import Faults
+from cip_ros.device.virtual.faults import Deviations, Faults
 from cip_ros.device.virtual.model import DeviceCore, Reported
 from cip_ros.device.virtual.pty import VirtualRig
 
@@ -112,7 +119,33 @@ def _fault_options(p: argparse.ArgumentParser) -> None:
     p.add_argument('--driver-fault-clear-at', type=_non_negative, metavar='S',
                    help='the driver fault clears at S seconds')
     p.add_argument('--clock-drift-ppm', type=float, default=0.0,
-                   help='the device crystal runs this much fast (ppm)')
+                   help='the device crystal runs this much fast (ppm, within +-50000)')
+    p.add_argument('--reset-at', type=_non_negative, metavar='S',
+                   help='the device resets at S seconds (it boots again: disarmed, '
+                   'unconfigured, POWER_ON, its sequence and counts from 0)')
+    p.add_argument('--lose-steps', type=_probability, default=0.0, metavar='SHARE',
+                   help='the motor loses this share of the steps issued (the cart falls '
+                   "behind the device's steps_total)")
+
+
+def _deviation_options(p: argparse.ArgumentParser) -> None:
+    """The options that make the device break a rule of the specification."""
+    g = p.add_argument_group('rules broken on purpose (for rig_check)')
+    g.add_argument('--report-tick-us', type=int, default=1000, metavar='N',
+                   help='IDENTITY reports this tick_us (it still ticks every 1000 us)')
+    for flag, text in (
+            ('--accept-any-config', 'CONFIG is accepted without its range checks (6.6)'),
+            ('--arm-unchecked', 'ARM is accepted on a stale STATE (6.6)'),
+            ('--late-commands', 'a COMMAND takes effect a tick late (6.2)'),
+            ('--no-command-stale', 'an expired COMMAND is applied, no COMMAND_STALE (6.4)'),
+            ('--no-timeout-ramp', 'the command timeout stops at once, without its ramp (6.5)'),
+            ('--no-command-timeout', 'no command timeout: the rate is held for ever (6.5)'),
+            ('--ignore-disarm', 'DISARM is ACKed and ignored (6.6)'),
+            ('--uncounted-rx-errors', 'frames it drops are not counted in rx_errors (6.8)'),
+            ('--swap-end-stops', 'each end-stop switch is reported as the other (5.2)')):
+        g.add_argument(flag, action='store_true', help=text)
+    g.add_argument('--reverse-time-at', type=_non_negative, metavar='S',
+                   help='the STATE of the tick at S seconds carries a t_us 5 ms early (3)')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -144,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f'version byte of its frames; frames of another are NAKed '
                    f'(default {PROTOCOL_VERSION})')
     _fault_options(p)
+    _deviation_options(p)
     p.add_argument('--hold', action='store_true',
                    help='a hand holds the pendulum still at its initial state until the first '
                    'COMMAND after an ARM is applied (the cart at rest meanwhile)')
@@ -156,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
                    'hanging, half a revolution upright (added to --pendulum-count-offset)')
     p.add_argument('--trace', metavar='PATH',
                    help='write one CSV line per tick: the true state, rate, mode, faults')
+    p.add_argument('--control', action='store_true',
+                   help='a hand acts on the rig through lines on stdin: press|release '
+                   'neg|pos, driver-fault on|off, reset')
     p.add_argument('--stats', action='store_true', help='print counters to stderr at exit')
     return p
 
@@ -199,9 +236,12 @@ def build_core(args: argparse.Namespace) -> tuple[DeviceCore, PlantState]:
     initial = args.initial if args.initial is not None else \
         get_scenario(args.scenario).initial_state
     reported = _reported(args, config)
-    if not (math.isfinite(args.clock_drift_ppm) and abs(args.clock_drift_ppm) <= 1e4):
+    if not (math.isfinite(args.clock_drift_ppm) and abs(args.clock_drift_ppm) <= 5e4):
         raise CipError(f'--clock-drift-ppm = {args.clock_drift_ppm} must be finite and '
-                       f'within +-10000')
+                       f'within +-50000')
+    if not 1 <= args.report_tick_us <= 0xFFFF_FFFF:
+        raise CipError(f'--report-tick-us = {args.report_tick_us} must be within '
+                       f'[1, 4294967295]')
     if not 0 <= args.protocol_version <= 255:
         raise CipError(f'--protocol-version = {args.protocol_version} must be within '
                        f'[0, 255]')
@@ -217,10 +257,22 @@ def build_core(args: argparse.Namespace) -> tuple[DeviceCore, PlantState]:
     core = DeviceCore(config, start, reported, start_us=args.start_time_us,
                       cart_count_offset=args.cart_count_offset,
                       pendulum_count_offset=offset, end_stop_m=args.end_stop_m,
-                      version=args.protocol_version)
+                      version=args.protocol_version, deviations=_deviations(args),
+                      lost_step_share=args.lose_steps)
     if args.hold:
         core.hold()
     return core, initial
+
+
+def _deviations(args: argparse.Namespace) -> Deviations:
+    return Deviations(
+        report_tick_us=args.report_tick_us, accept_any_config=args.accept_any_config,
+        arm_unchecked=args.arm_unchecked, late_commands=args.late_commands,
+        no_command_stale=args.no_command_stale, no_timeout_ramp=args.no_timeout_ramp,
+        no_command_timeout=args.no_command_timeout, ignore_disarm=args.ignore_disarm,
+        uncounted_rx_errors=args.uncounted_rx_errors, swap_end_stops=args.swap_end_stops,
+        reverse_time_at_tick=-1 if args.reverse_time_at is None
+        else round(args.reverse_time_at * 1000))
 
 
 def _faults(args: argparse.Namespace) -> Faults:
@@ -233,18 +285,23 @@ def _faults(args: argparse.Namespace) -> Faults:
         driver_fault_at_s=-1.0 if args.driver_fault_at is None else args.driver_fault_at,
         driver_fault_clear_at_s=-1.0 if args.driver_fault_clear_at is None
         else args.driver_fault_clear_at,
-        clock_drift_ppm=args.clock_drift_ppm)
+        clock_drift_ppm=args.clock_drift_ppm,
+        reset_at_s=-1.0 if args.reset_at is None else args.reset_at)
 
 
 def _serve(rig: VirtualRig, link: Path | None) -> None:
-    """Print the path, run until stopped; SIGUSR1 lifts a hanging pendulum."""
+    """Print the path, run until stopped; SIGUSR1 lifts a hanging pendulum, SIGUSR2 resets."""
     def stop(signum: int, frame: FrameType | None) -> None:
         rig.stop_requested = True
 
     def lift(signum: int, frame: FrameType | None) -> None:
         rig.lift_requested = rig.lift_to is not None
 
-    handlers = {signal.SIGINT: stop, signal.SIGTERM: stop, signal.SIGUSR1: lift}
+    def reset(signum: int, frame: FrameType | None) -> None:
+        rig.reset_requested = True
+
+    handlers = {signal.SIGINT: stop, signal.SIGTERM: stop, signal.SIGUSR1: lift,
+                signal.SIGUSR2: reset}
     previous = {s: signal.signal(s, h) for s, h in handlers.items()}
     try:
         print(link if link is not None else rig.slave_path, flush=True)
@@ -278,7 +335,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if trace is not None:
         trace.write(TRACE_HEADER)
-    rig = VirtualRig(core, _faults(args), args.seed, trace=trace, lift_to=initial)
+    control = sys.stdin.fileno() if args.control else None
+    if control is not None:
+        os.set_blocking(control, False)
+    rig = VirtualRig(core, _faults(args), args.seed, trace=trace, lift_to=initial,
+                     control=control)
     try:
         if link is not None:
             if link.is_symlink():
@@ -293,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f'virtual_rig: ticks {core.tick_index} late {rig.late_ticks} frames_tx '
               f'{rig.frames_tx} dropped {rig.frames_dropped} tx_overflow {rig.tx_overflow} '
               f'corrupted {rig.corrupt_tx.corrupted} frames_rx {rig.frames_rx} rx_errors '
-              f'{core.rx_errors} commands_dropped {core.commands_dropped}', file=sys.stderr)
+              f'{core.rx_errors} commands_dropped {core.commands_dropped} resets '
+              f'{core.resets}', file=sys.stderr)
     return 0
 
 

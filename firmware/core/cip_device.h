@@ -73,7 +73,8 @@ typedef struct {
     uint32_t command_seq;
     uint32_t command_rx_us;
     uint32_t command_state_seq; /* its state_seq: a port's diagnostics can time 7.6 */
-    uint32_t reference_seq; /* a COMMAND must be newer than this */
+    uint32_t reference_seq; /* the one COMMAND reference (6.4): the seq of the last ARM
+                               accepted or COMMAND applied; a COMMAND must be newer */
     uint32_t deadline_us;
     uint16_t rx_errors;
     uint16_t commands_dropped;

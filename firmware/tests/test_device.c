@@ -336,6 +336,44 @@ static void test_command_rules(void)
     CHECK_EQ(rig.replies[0].type, CIP_T_ACK);
 }
 
+/* 7.2: the first COMMAND may follow the ARM at once, before its ACK. The device handles
+ * both at the same tick in arrival order, so it applies the COMMAND behind an accepted
+ * ARM (its seq is newer than the ARM's, the one reference of 6.4) and drops the one
+ * behind a refused ARM. */
+static void test_command_right_behind_the_arm(void)
+{
+    rig_init(&rig, 1000000);
+    rig_tick(&rig);
+    CHECK(rig_configure(&rig, R80M, A16, A16, 20000, 0));
+    cip_msg_t a = msg_arm(rig.state_t_us);
+    uint32_t arm_seq = rig_send(&rig, &a, 400);
+    cip_msg_t c = msg_command(5000, rig.state_t_us + 100000, rig.state_seq);
+    uint32_t seq = rig_send(&rig, &c, 360);
+    rig_tick(&rig);
+    CHECK_EQ(rig.n_replies, 1);
+    CHECK_EQ(rig.replies[0].type, CIP_T_ACK);
+    CHECK_EQ(rig.replies[0].u.ack.request_seq, arm_seq);
+    CHECK_EQ(rig.state.mode, CIP_MODE_ARMED);
+    CHECK_EQ(rig.state.command_seq, seq);
+    CHECK(rig.state.status & CIP_ST_COMMAND_APPLIED);
+    CHECK_EQ(rig.state.rate_millisteps_s, 5000);
+    cip_msg_t d = msg_simple(CIP_T_DISARM);
+    CHECK_EQ(rig_request(&rig, &d).type, CIP_T_ACK);
+    CHECK_EQ(rig.state.mode, CIP_MODE_DISARMED); /* 5000 <= decel: at rest at once */
+    uint16_t dropped = rig.state.commands_dropped;
+    a = msg_arm(rig.state_t_us - 60000u); /* stale: refused */
+    rig_send(&rig, &a, 400);
+    c = msg_command(5000, rig.state_t_us + 100000, rig.state_seq);
+    seq = rig_send(&rig, &c, 360);
+    rig_tick(&rig);
+    CHECK_EQ(rig.n_replies, 1);
+    CHECK_EQ(rig.replies[0].type, CIP_T_NAK);
+    CHECK_EQ(rig.replies[0].u.nak.reason, CIP_NAK_STALE_STATE);
+    CHECK_EQ(rig.state.mode, CIP_MODE_DISARMED);
+    CHECK_EQ(rig.state.commands_dropped, dropped + 1);
+    CHECK(rig.state.command_seq != seq);
+}
+
 static void test_rate_and_accel_limits(void)
 {
     rig_init(&rig, 0);
@@ -675,6 +713,7 @@ const test_case_t device_tests[] = {
     {"device_timeout_ramp_closed_form", test_timeout_ramp},
     {"device_command_deadline", test_command_deadline_is_earlier_of_expiry_and_timeout},
     {"device_command_rules", test_command_rules},
+    {"device_command_right_behind_the_arm", test_command_right_behind_the_arm},
     {"device_rate_and_accel_limits", test_rate_and_accel_limits},
     {"device_disarm", test_disarm},
     {"device_ping", test_ping},

@@ -5,7 +5,8 @@ ramp, step generator, end stops, counter wrap) are built with the system compile
 temporary directory, under AddressSanitizer and UBSan, and must all pass. The C codec
 is then compared with the Python codec on random and corrupted frames. Last,
 ``cip_harness`` (the firmware core on a pseudo-terminal with a simulated rig) is
-driven with ``SerialLink`` and the Python codec, as a host drives a real device.
+driven with ``SerialLink`` and the Python codec, as a host drives a real device, and
+checked by the conformance kit of ``rig_check``.
 
 Timing: the machine is shared (2 cores, load 4-5 from other work) and not real-time, so
 the pty tests count frames and read the device's own clock in the STATE stream; every
@@ -40,6 +41,7 @@ from cip_ros.core.sensors import Encoders
 from cip_ros.core.stepper import StepperDriver
 from cip_ros.device import codec
 from cip_ros.device import protocol as p
+from cip_ros.device.conformance import PASS, Plan, run_checks, SKIP
 from cip_ros.device.errors import ProtocolError
 from cip_ros.device.link import LinkEvent, SerialLink
 from cip_ros.device.protocol import DeviceMode, Fault, NakReason, Status
@@ -570,3 +572,28 @@ def test_harness_driver_fault_and_stall(build: Path) -> None:
     assert before.mode == DeviceMode.ARMED and stall.rate_millisteps_s == 0
     assert h.stats['tx_discarded_bytes'] > 0
 
+
+
+class _NoOperator:
+    """rig_check without a person: it confirms, and is never asked to act (no --interactive)."""
+
+    def confirm(self, question: str) -> bool:
+        return True
+
+    def tell(self, instruction: str) -> None:
+        raise AssertionError(f'asked without --interactive: {instruction}')
+
+
+def test_rig_check_passes_against_the_harness(build: Path) -> None:
+    """The conformance kit of docs/device_protocol.md against the C firmware, motion included.
+
+    The two checks that need an operator are the only ones skipped.
+    """
+    with harness(build, '--pendulum', 'fixed') as h:
+        results, identity = run_checks(h.path, Plan(Config(), 0.02), _NoOperator())
+    report = '\n'.join(c.line() for c in results)
+    assert identity is not None and identity.firmware_id == 'cip-fw-harness'
+    assert all(c.verdict == PASS for c in results if c.section not in ('5.2', '6.1')), report
+    skipped = [(c.section, c.verdict) for c in results if c.verdict == SKIP]
+    assert skipped == [('5.2', SKIP), ('6.1', SKIP)], report
+    assert len(results) >= 30

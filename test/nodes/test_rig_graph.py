@@ -518,3 +518,60 @@ def test_an_encoder_zeroed_hanging_balances_after_the_calibration(
         assert abs(mean - 0.036) < 0.04, mean
 
     retried(attempt, check, tmp_path)
+
+
+# A device reset and the command line -------------------------------------------------
+
+def test_a_device_reset_leaves_the_bridge_inactive_and_the_graph_running(
+        tmp_path: Path, probe_context: tuple[Context, int]) -> None:
+    """Spec 7.4: the loop stops, the handshake runs again, arming is the operator's act."""
+    context, domain = probe_context
+    rig = start_rigs(tmp_path, {'rig': ['--hold']})['rig']
+    log = tmp_path / 'rig_graph.log'
+    graph = _graph(rig, domain, log)
+    probe = Probe(context)
+    try:
+        start = _released(rig)
+        rig.wait(lambda r: r.t_us >= start.t_us + 1e6, 20.0, 'a second of balance', probe.spin)
+        rig.signal(signal.SIGUSR2)  # the device's watchdog resets it
+        booted = rig.wait(lambda r: r.faults == Fault.POWER_ON and r.mode ==
+                          DeviceMode.DISARMED, 10.0, 'the device booted again', probe.spin)
+        configured = rig.wait(lambda r: bool(r.status & Status.CONFIGURED), 10.0,
+                              'the handshake after the reset', probe.spin)
+
+        def reported() -> bool:
+            report = probe.report('rig_bridge: device')
+            return report is not None and 'reset' in report.message and \
+                report.value('lifecycle_state') == 'inactive'
+        assert spin_until(probe.executor_, reported, 10.0), probe.report('rig_bridge: device')
+        report = probe.report('rig_bridge: device')
+        assert report is not None and report.level == Health.WARN, report
+        assert int(report.value('device_resets')) == 1
+        probe.spin(1.0)
+        rig.read()
+        assert graph.poll() is None  # the graph runs on: a reset is not an error
+        after = [r for r in rig.rows if r.t_us >= booted.t_us and r.tick >= booted.tick]
+        assert not any(r.status & Status.OUTPUTS_ENABLED for r in after)  # nobody armed it
+        assert configured.tick >= booted.tick
+        # The operator arms again.
+        assert probe.transition('/cip/rig_bridge', Transition.TRANSITION_ACTIVATE)
+        rig.wait(lambda r: bool(r.status & Status.OUTPUTS_ENABLED), 10.0, 'ARMED again',
+                 probe.spin)
+    finally:
+        codes = _stop([graph])
+        rig.read()
+        rig.close()
+        probe.destroy_node()
+    text = log.read_text()
+    assert 'handshake again after the device reset' in text
+    assert 'unconfigured after a device error' not in text
+    assert codes == [0]
+
+
+@pytest.mark.parametrize('executable', ['rig_graph', 'sim_graph'])
+def test_help_prints_the_usage_and_starts_nothing(executable: str) -> None:
+    done = subprocess.run([*command_line(executable), '--help'], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith(f'usage: {executable} [-h] [--record]'), done.stdout
+    assert '--ros-args' in done.stdout and '[INFO]' not in done.stdout + done.stderr

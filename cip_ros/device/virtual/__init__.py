@@ -5,8 +5,8 @@
 (cip_ros.tools.virtual_rig). ROS-free.
 """
 
-from cip_ros.device.virtual.faults import Faults
+from cip_ros.device.virtual.faults import Deviations, Faults
 from cip_ros.device.virtual.model import DeviceCore, Reported
 from cip_ros.device.virtual.pty import VirtualRig
 
-__all__ = ['DeviceCore', 'Faults', 'Reported', 'VirtualRig']
+__all__ = ['DeviceCore', 'Deviations', 'Faults', 'Reported', 'VirtualRig']

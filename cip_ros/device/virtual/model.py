@@ -56,7 +56,10 @@ from cip_ros.device.protocol import (
     wrap_i32,
     wrap_u32,
 )
+from cip_ros.device.virtual.faults import Deviations
 
+SPEC = Deviations()
+"""A device that keeps every rule."""
 FIRMWARE_ID = 'cip-virtual-rig'
 FIRMWARE_VERSION = (0 << 16) | (1 << 8) | 0
 MAX_RATE_MILLISTEPS_S = 400_000_000
@@ -115,12 +118,17 @@ class DeviceCore:
         ``config.safety.end_stop_m``).
     version : int
         Protocol version of the frames it sends and accepts.
+    deviations : Deviations
+        Rules of the specification it breaks on purpose (for a conformance check).
+    lost_step_share : float
+        Share of the issued steps the motor loses (0: it follows every step).
     """
 
     def __init__(self, config: Config, initial: PlantState, reported: Reported, *,
                  start_us: int = 0, cart_count_offset: int = 0,
                  pendulum_count_offset: int = 0, end_stop_m: float | None = None,
-                 version: int = PROTOCOL_VERSION) -> None:
+                 version: int = PROTOCOL_VERSION, deviations: Deviations = SPEC,
+                 lost_step_share: float = 0.0) -> None:
         self.config = config
         self.plant = CartPendulumPlant(config.plant, config.stepper, TICK_US * 1e-6,
                                        initial._replace(cart_velocity_m_s=0.0))
@@ -138,8 +146,23 @@ class DeviceCore:
         self.end_stop_m = config.safety.end_stop_m if end_stop_m is None else end_stop_m
         self.cart_count_offset = cart_count_offset
         self.pendulum_count_offset = pendulum_count_offset
+        self.deviations = deviations
+        self.lost_step_share = lost_step_share
         self.tick_index = 0
-        self.t_us = wrap_u32(start_us)
+        self.boot_us = wrap_u32(start_us)
+        self.motor_steps = 0
+        """Steps the motor made (the cart's), from the start: the issued ones less the lost."""
+        self._lost = 0.0  # steps lost, the fraction not yet a whole step
+        self.hand_neg = self.hand_pos = False
+        """A hand presses the negative / positive end-stop switch."""
+        self.hand_driver_fault = False
+        """A hand holds the driver's fault input active."""
+        self.resets = 0
+        self._boot()
+
+    def _boot(self) -> None:
+        """The device's own state at power-on (section 6.1): the rig is not the device's."""
+        self.t_us = self.boot_us
         self.tx_seq = 0
         self.mode = DeviceMode.DISARMED
         self.configured = False
@@ -162,13 +185,35 @@ class DeviceCore:
         self.driver_fault_input = False
         self.late = False
         self._rx: deque[tuple[int, bytes]] = deque()
+        self._late_command: tuple[Command | None, int] = (None, 0)
+
+    def reset(self) -> None:
+        """The device boots again (a watchdog reset): the rig stays where it is.
+
+        Its state starts over as at power-on (6.1): DISARMED, not configured, POWER_ON,
+        sequence, device time and steps from the start, and its incremental encoders count
+        from 0 where the cart and the pendulum are now.
+        """
+        cart, pendulum = self.encoders.read(self.plant.state)
+        self.cart_count_offset, self.pendulum_count_offset = -cart, -pendulum
+        self.resets += 1
+        self._state_times.clear()
+        self._boot()
+
+    def receive_too_long(self) -> None:
+        """The receiver dropped a too-long frame (6.8: ``rx_errors`` + 1)."""
+        self._rx_error()
+
+    def _rx_error(self) -> None:
+        if not self.deviations.uncounted_rx_errors:
+            self.rx_errors = (self.rx_errors + 1) & 0xFFFF
 
     # -- receive path --------------------------------------------------------------
 
     def receive(self, frame: bytes, rx_us: int) -> None:
         """Queue one frame (COBS bytes without the delimiter) that arrived at ``rx_us``."""
         if len(self._rx) >= RX_QUEUE_FRAMES:
-            self.rx_errors = (self.rx_errors + 1) & 0xFFFF
+            self._rx_error()
             return
         self._rx.append((wrap_u32(rx_us), frame))
 
@@ -203,14 +248,15 @@ class DeviceCore:
                                      err.expected))
             return None
         except ProtocolError:  # COBS, size bounds, CRC: nothing in it can be trusted
-            self.rx_errors = (self.rx_errors + 1) & 0xFFFF
+            self._rx_error()
             return None
         if isinstance(message, Command):
             return message
         if isinstance(message, Identify):
             r = self.reported
             out.append(self._send(Identity(
-                0, message.seq, FIRMWARE_ID, FIRMWARE_VERSION, TICK_US, r.cart_counts_per_m,
+                0, message.seq, FIRMWARE_ID, FIRMWARE_VERSION, self.deviations.report_tick_us,
+                r.cart_counts_per_m,
                 r.pendulum_counts_per_rev, r.steps_per_m, MAX_RATE_MILLISTEPS_S,
                 MAX_ACCEL_STEPS_S2, MIN_COMMAND_TIMEOUT_US, MAX_COMMAND_TIMEOUT_US,
                 END_STOP_MODES)))
@@ -219,7 +265,7 @@ class DeviceCore:
         elif isinstance(message, Arm):
             out.append(self._arm(message, rx_us))
         elif isinstance(message, Disarm):
-            if self.mode == DeviceMode.ARMED:
+            if self.mode == DeviceMode.ARMED and not self.deviations.ignore_disarm:
                 self.mode = DeviceMode.RAMPING if self.rate else DeviceMode.DISARMED
             out.append(self._send(Ack(0, message.seq, MessageType.DISARM, rx_us)))
         elif isinstance(message, Ping):
@@ -242,11 +288,14 @@ class DeviceCore:
              MAX_COMMAND_TIMEOUT_US),
         )
         for name, value, low, high in checks:
+            if self.deviations.accept_any_config:
+                break
             if value < low:
                 return self._nak(c.seq, t, NakReason.BAD_VALUE, low, at[name])
             if value > high:
                 return self._nak(c.seq, t, NakReason.BAD_VALUE, high, at[name])
-        if c.end_stop_mode > 7 or not END_STOP_MODES >> c.end_stop_mode & 1:
+        if not self.deviations.accept_any_config and (
+                c.end_stop_mode > 7 or not END_STOP_MODES >> c.end_stop_mode & 1):
             return self._nak(c.seq, t, NakReason.BAD_VALUE, END_STOP_MODES,
                              at['end_stop_mode'])
         self.max_rate = c.max_rate_millisteps_s
@@ -266,7 +315,7 @@ class DeviceCore:
         if not self.configured:
             return self._nak(a.seq, t, NakReason.NOT_CONFIGURED)
         age = diff_u32(rx_us, a.state_t_us)
-        if not 0 <= age <= ARM_MAX_AGE_US:
+        if not 0 <= age <= ARM_MAX_AGE_US and not self.deviations.arm_unchecked:
             return self._nak(a.seq, t, NakReason.STALE_STATE, age)
         self.mode = DeviceMode.ARMED
         self.faults = 0
@@ -289,11 +338,16 @@ class DeviceCore:
         state = self.plant.state
         cart, pendulum = self.encoders.read(state)
         x = state.cart_position_m
-        neg = x <= -self.end_stop_m
-        pos = x >= self.end_stop_m
+        neg = x <= -self.end_stop_m or self.hand_neg
+        pos = x >= self.end_stop_m or self.hand_pos
+        if self.deviations.swap_end_stops:
+            neg, pos = pos, neg
         steps_at_k = self.steps_total
         out: list[bytes] = []
         command, command_rx, status = self._take_frames(out)
+        if self.deviations.late_commands:
+            (command, command_rx), self._late_command = self._late_command, (command,
+                                                                            command_rx)
         status |= self._safety(command, command_rx, t_k, neg, pos)
         status |= self._next_rate(neg, pos)
         status |= self._conditions(neg, pos)
@@ -301,8 +355,10 @@ class DeviceCore:
         self.last_status = status
         self._state_times[self.tx_seq] = t_k
         self._state_times.pop(wrap_u32(self.tx_seq - STATES_REMEMBERED), None)
+        reported_t = t_k if self.tick_index != self.deviations.reverse_time_at_tick else \
+            wrap_u32(t_k - 5 * TICK_US)
         out.append(self._send(State(
-            0, t_k, wrap_i32(cart + self.cart_count_offset),
+            0, reported_t, wrap_i32(cart + self.cart_count_offset),
             wrap_i32(pendulum + self.pendulum_count_offset), wrap_i32(steps_at_k), self.rate,
             self.command_seq, self.command_rx_us, self.mode, status, self.faults,
             self.rx_errors, self.commands_dropped)))
@@ -324,17 +380,19 @@ class DeviceCore:
             got = self._handle(frame, rx_us, out)
             if got is None:
                 continue
+            # One reference (6.4): the last ARM accepted or COMMAND applied.
             if self.mode != DeviceMode.ARMED or diff_u32(got.seq, self.reference_seq) <= 0:
                 self._drop_command()
                 continue
-            if diff_u32(got.expires_us, rx_us) <= 0:
+            if diff_u32(got.expires_us, rx_us) <= 0 and not self.deviations.no_command_stale:
                 self._drop_command()
                 status |= Status.COMMAND_STALE
                 continue
             if command is not None:
-                self._drop_command()
+                self._drop_command()  # one of the two is not the newest
+                if diff_u32(got.seq, command.seq) <= 0:
+                    continue
             command, command_rx = got, rx_us
-            self.reference_seq = got.seq
         return command, command_rx, status
 
     def _safety(self, command: Command | None, command_rx: int, t_k: int, neg: bool,
@@ -354,7 +412,7 @@ class DeviceCore:
             command = None
         if self.mode == DeviceMode.ARMED:
             if command is not None:
-                self.command_seq = command.seq
+                self.command_seq = self.reference_seq = command.seq
                 self.command_rx_us = command_rx
                 self.command_state_t_us = self._state_times.get(command.state_seq, 0)
                 self.target = command.rate_millisteps_s
@@ -362,9 +420,13 @@ class DeviceCore:
                 latest = wrap_u32(command_rx + self.command_timeout_us)
                 self.deadline_us = expires if diff_u32(expires, latest) < 0 else latest
                 status |= Status.COMMAND_APPLIED
-            elif diff_u32(t_k, self.deadline_us) >= 0:
+            elif diff_u32(t_k, self.deadline_us) >= 0 and \
+                    not self.deviations.no_command_timeout:
                 self.faults |= Fault.COMMAND_TIMEOUT
                 self.mode = DeviceMode.RAMPING
+                if self.deviations.no_timeout_ramp:
+                    self.mode = DeviceMode.DISARMED
+                    self.rate = 0
         if self.mode in (DeviceMode.ARMED, DeviceMode.RAMPING) and (
                 (neg and self.rate < 0) or (pos and self.rate > 0)):
             self.faults |= Fault.END_STOP
@@ -429,12 +491,22 @@ class DeviceCore:
         A held pendulum (the hand of ``hold``) stays where it is, and with it the cart,
         until a COMMAND is applied or the rate leaves 0.
         """
+        previous = self.steps_total
         self.step_accumulator += self.rate
         self.steps_total = (self.step_accumulator + _STEP_UNITS // 2) // _STEP_UNITS
+        moved = self.steps_total - previous
+        rate_hz = self.rate / 1000.0
+        if self.lost_step_share and moved:
+            self._lost += abs(moved) * self.lost_step_share
+            lost = int(self._lost)
+            self._lost -= lost
+            moved -= lost if moved > 0 else -lost
+            rate_hz *= 1.0 - self.lost_step_share
+        self.motor_steps += moved
         if self.held and (status & Status.COMMAND_APPLIED or self.rate):
             self.held = False
         if not self.held:
-            self.plant.advance(self.rate / 1000.0, self.steps_total)
+            self.plant.advance(rate_hz, self.motor_steps)
 
     # -- the hand ------------------------------------------------------------------
 
@@ -447,12 +519,12 @@ class DeviceCore:
         """
         if pendulum is not None:
             x = self.plant.state.cart_position_m
-            home = x - self.steps_total * self.plant.m_per_microstep
+            home = x - self.motor_steps * self.plant.m_per_microstep
             plant = CartPendulumPlant(self.config.plant, self.config.stepper, TICK_US * 1e-6,
                                       PlantState(home, self.rate / 1000.0 *
                                                  self.plant.m_per_microstep,
                                                  pendulum.pendulum_angle_rad, 0.0))
-            plant.total_microsteps = self.steps_total
+            plant.total_microsteps = self.motor_steps
             plant.sample = self.plant.sample
             self.plant = plant
         self.held = True

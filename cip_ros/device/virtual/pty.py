@@ -4,6 +4,11 @@
 to absolute deadlines of ``time.monotonic_ns``, counts its late ticks, injects the
 :class:`~cip_ros.device.virtual.faults.Faults` asked for and writes the trace, one line per
 tick, that tests read to judge stops and excursions on the device's own clock.
+
+A hand may act on the rig while it runs, by lines on a control descriptor (``virtual_rig
+--control`` reads them from stdin): ``press neg|pos`` and ``release neg|pos`` (an end-stop
+switch), ``driver-fault on|off`` (the driver's fault input) and ``reset`` (the device
+boots again, as on a watchdog reset; so does :attr:`VirtualRig.reset_requested`).
 """
 
 from __future__ import annotations
@@ -13,10 +18,12 @@ import errno
 import os
 import random
 import select
+import sys
 import time
 import tty
 from typing import TextIO
 
+from cip_ros.core.errors import CipError
 from cip_ros.core.records import PlantState
 from cip_ros.device.codec import FrameBuffer
 from cip_ros.device.virtual.faults import ByteCorrupter, Faults
@@ -32,7 +39,8 @@ class VirtualRig:
     """The pty and the 1 kHz loop around a :class:`DeviceCore`."""
 
     def __init__(self, core: DeviceCore, faults: Faults, seed: int | None = None, *,
-                 trace: TextIO | None = None, lift_to: PlantState | None = None) -> None:
+                 trace: TextIO | None = None, lift_to: PlantState | None = None,
+                 control: int | None = None) -> None:
         self.core = core
         self.trace = trace
         """One CSV line per tick goes here (``TRACE_HEADER``)."""
@@ -48,6 +56,10 @@ class VirtualRig:
         os.set_blocking(self.master, False)
         self.slave_path = os.ttyname(self.slave)
         self.stop_requested = False
+        self.reset_requested = False
+        """The device resets at its next tick (a watchdog reset)."""
+        self.control = control
+        self._control_text = ''
         self.late_ticks = 0
         self.frames_tx = 0
         self.frames_dropped = 0
@@ -56,6 +68,7 @@ class VirtualRig:
         self._tx = bytearray(b'\x00')  # a lone delimiter at boot ends any partial frame
         self._delayed: deque[tuple[int, bytes]] = deque()
         self._rx_buffer = FrameBuffer(synced=True)
+        self._too_long = 0
         self._start_us = core.t_us
 
     def close(self) -> None:
@@ -101,6 +114,41 @@ class VirtualRig:
                 raise
             del self._tx[:n]
 
+    def _hand(self) -> None:
+        """Read the control lines that have come (never blocks); each acts on the rig."""
+        if self.control is None:
+            return
+        try:
+            data = os.read(self.control, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        if not data:
+            self.control = None  # its writer has gone
+            return
+        self._control_text += data.decode('ascii', 'replace')
+        *lines, self._control_text = self._control_text.split('\n')
+        for line in lines:
+            if line.strip():
+                try:
+                    self.act(line)
+                except CipError as err:  # a typo of the hand must not stop the device
+                    print(f'virtual_rig: {err}', file=sys.stderr, flush=True)
+
+    def act(self, line: str) -> None:
+        """One hand action (the module docstring lists them); CipError for another line."""
+        core = self.core
+        words = line.split()
+        match words:
+            case ['press' | 'release' as verb, 'neg' | 'pos' as side]:
+                setattr(core, f'hand_{side}', verb == 'press')
+            case ['driver-fault', 'on' | 'off' as how]:
+                core.hand_driver_fault = how == 'on'
+            case ['reset']:
+                self.reset_requested = True
+            case _:
+                raise CipError(f'control line {line!r} is not press|release neg|pos, '
+                               f'driver-fault on|off or reset')
+
     def _device_us(self, now_ns: int, start_ns: int) -> int:
         """Device time at host time ``now_ns`` (the device's crystal, with its drift)."""
         scale = 1.0 + self.faults.clock_drift_ppm * 1e-6
@@ -121,7 +169,11 @@ class VirtualRig:
                 raise
             if not data:
                 return
-            for frame in self._rx_buffer.feed(data):
+            frames = self._rx_buffer.feed(data)
+            while self._too_long < self._rx_buffer.overlong:
+                self._too_long += 1
+                self.core.receive_too_long()
+            for frame in frames:
                 if f.drop_rx > 0.0 and self.rng.random() < f.drop_rx:
                     continue
                 self.frames_rx += 1
@@ -135,18 +187,30 @@ class VirtualRig:
         start_ns = time.monotonic_ns()
         first_tick = core.tick_index
         self._start_us = core.t_us
+        begin_ns = start_ns
+        reset_at = f.reset_at_s
         while not self.stop_requested:
             now = time.monotonic_ns()
-            elapsed_s = (now - start_ns) / 1e9
+            elapsed_s = (now - begin_ns) / 1e9
             if 0.0 <= f.disconnect_after_s <= elapsed_s:
                 return
             deadline = start_ns + int((core.tick_index - first_tick) * period_ns)
             if now >= deadline:
+                if self.reset_requested or 0.0 <= reset_at <= elapsed_s:
+                    # A reboot: the device clock and the link start again from this tick.
+                    self.reset_requested, reset_at = False, -1.0
+                    core.reset()
+                    start_ns, first_tick, self._start_us = deadline, core.tick_index, core.t_us
+                    self._tx[:] = b'\x00'
+                    self._delayed.clear()
+                    self._rx_buffer = FrameBuffer(synced=True)
+                    self._too_long = 0
                 self._read(now, start_ns)  # a late loop still hears the host every tick
                 core.late = now - deadline > LATE_TICK_NS
                 self.late_ticks += core.late
-                core.driver_fault_input = (0.0 <= f.driver_fault_at_s <= elapsed_s and not
-                                           0.0 <= f.driver_fault_clear_at_s <= elapsed_s)
+                core.driver_fault_input = core.hand_driver_fault or (
+                    0.0 <= f.driver_fault_at_s <= elapsed_s and not
+                    0.0 <= f.driver_fault_clear_at_s <= elapsed_s)
                 if self.lift_requested:
                     self.lift_requested = False
                     core.hold(self.lift_to)
@@ -162,13 +226,16 @@ class VirtualRig:
             if self._delayed:
                 wake = min(wake, self._delayed[0][0])
             writers = [self.master] if self._tx else []
+            readers = [self.master] if self.control is None else [self.master, self.control]
             try:
-                readable, writable, _ = select.select([self.master], writers, [],
+                readable, writable, _ = select.select(readers, writers, [],
                                                       max(0.0, (wake - now) / 1e9))
             except InterruptedError:
                 continue
             now = time.monotonic_ns()
-            if readable:
+            if self.control is not None and self.control in readable:
+                self._hand()
+            if self.master in readable:
                 self._read(now, start_ns)
             if writable or self._delayed:
                 self._flush(now)

@@ -197,6 +197,17 @@ def normal_scheduling() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+def real_time_allowed() -> bool:
+    """Whether this process may put a thread in SCHED_FIFO (tried on the calling thread)."""
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError:
+        return False
+    os.sched_setscheduler(0, before[0], before[1])
+    return True
+
+
 def thread_scheduling(tid: int = 0) -> str:
     """The class and priority of thread ``tid`` (0: the calling one): ``SCHED_FIFO 30``."""
     policy = os.sched_getscheduler(tid)

@@ -17,7 +17,12 @@ import textwrap
 import pytest
 
 from cip_ros.core.errors import ConfigError
-from cip_ros.core.scheduling import LoopThreads, RealtimeRequest, thread_scheduling
+from cip_ros.core.scheduling import (
+    LoopThreads,
+    real_time_allowed,
+    RealtimeRequest,
+    thread_scheduling,
+)
 
 NOBODY = 65534
 CHILD = textwrap.dedent("""
@@ -59,16 +64,7 @@ def _child(request: dict[str, object], drop_rights: bool = False) -> dict[str, o
     return result
 
 
-def _may_use_real_time() -> bool:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-    except PermissionError:
-        return False
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    return True
-
-
-REAL_TIME = pytest.mark.skipif(not _may_use_real_time(),
+REAL_TIME = pytest.mark.skipif(not real_time_allowed(),
                                reason='this machine refuses SCHED_FIFO to the tests '
                                       '(no CAP_SYS_NICE, RLIMIT_RTPRIO 0)')
 
@@ -105,7 +101,7 @@ def test_the_loop_thread_runs_on_its_cpu_and_the_process_keeps_the_others() -> N
     assert result['affinity'] == [cpu]  # the joining thread is the process's main thread
 
 
-@pytest.mark.skipif(os.getuid() != 0 and _may_use_real_time(),
+@pytest.mark.skipif(os.getuid() != 0 and real_time_allowed(),
                     reason='the tests can neither drop root nor lack the rights')
 def test_a_refusal_says_why_and_how_to_fix_it_and_the_loop_runs_on() -> None:
     result = _child({'priority': 30}, drop_rights=True)
@@ -133,3 +129,10 @@ def test_a_cpu_the_process_may_not_use_is_named() -> None:
 def test_the_calling_threads_class_is_read() -> None:
     assert thread_scheduling() in ('SCHED_OTHER', 'SCHED_BATCH', 'SCHED_IDLE') or \
         thread_scheduling().startswith(('SCHED_FIFO ', 'SCHED_RR '))
+
+
+def test_asking_whether_real_time_is_allowed_changes_nothing() -> None:
+    before = thread_scheduling()
+    allowed = real_time_allowed()
+    assert thread_scheduling() == before
+    assert allowed is (os.getuid() == 0 or allowed)  # root may; others as their limits say

@@ -19,18 +19,9 @@ from graph_tools import fresh_domain_id, ros_env
 import pytest
 from rosbags.highlevel import AnyReader
 
-from cip_ros.core.scheduling import LIMITS_FIX
+from cip_ros.core.scheduling import LIMITS_FIX, real_time_allowed
 
 DURATION_S = 4.0
-
-
-def _may_use_real_time() -> bool:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-    except PermissionError:
-        return False
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    return True
 
 
 def _lower_limits() -> None:
@@ -65,7 +56,7 @@ def _statuses(bag: Path, node: str) -> list[tuple[int, str, dict[str, str]]]:
     return found
 
 
-@pytest.mark.skipif(not _may_use_real_time(),
+@pytest.mark.skipif(not real_time_allowed(),
                     reason='this machine refuses SCHED_FIFO to the tests (no CAP_SYS_NICE, '
                            'RLIMIT_RTPRIO 0): docs/realtime.md says how to grant it')
 def test_the_loop_threads_run_in_the_real_time_class(tmp_path: Path) -> None:

@@ -29,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Any
 
 from rclpy.node import Node
 
@@ -97,6 +98,21 @@ def proc_cpu_s(pids: list[int]) -> float:
     return total
 
 
+def five_commands(seconds: float, extra: dict[str, Any] | None = None
+                  ) -> dict[str, list[str]]:
+    """The command lines of the five real-time processes, as the launch file starts them.
+
+    Executable name -> command line, in the order to start them: the four loop nodes,
+    then plant_sim. ``extra``: further ``-p`` parameters for every node.
+    """
+    bindir = Path(sys.executable).parent
+    args = GraphArguments(params_file=PARAMS, mode='realtime',
+                          extra={'sim.duration_s': seconds, **(extra or {})})
+    launches = {n.name: n for n in describe(args)}
+    return {exe: [str(bindir / exe), *ros_arguments(launches[exe], args)]
+            for exe in (*LOOP, 'plant_sim')}
+
+
 def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float]:
     """Five processes in real time, started as the launch file starts them.
 
@@ -104,16 +120,11 @@ def five_processes(seconds: float, domain: int, logdir: Path) -> dict[str, float
     the plant's closing log line.
     """
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
-    bindir = Path(sys.executable).parent
-    args = GraphArguments(params_file=PARAMS, mode='realtime',
-                          extra={'sim.duration_s': seconds})
-    launches = {n.name: n for n in describe(args)}
-    procs = [subprocess.Popen([str(bindir / exe), *ros_arguments(launches[exe], args)],
-                              env=env, stdout=(logdir / f'{exe}.log').open('wb'),
+    commands = five_commands(seconds)
+    procs = [subprocess.Popen(commands[exe], env=env, stdout=(logdir / f'{exe}.log').open('wb'),
                               stderr=subprocess.STDOUT) for exe in LOOP]
     plant_log = logdir / 'plant_sim.log'
-    plant = subprocess.Popen([str(bindir / 'plant_sim'),
-                              *ros_arguments(launches['plant_sim'], args)], env=env,
+    plant = subprocess.Popen(commands['plant_sim'], env=env,
                              stdout=plant_log.open('wb'), stderr=subprocess.STDOUT)
     pids = [p.pid for p in (*procs, plant)]
     # Measure CPU over the middle of the run (after start-up and discovery).

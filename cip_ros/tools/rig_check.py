@@ -2,9 +2,9 @@
 
 It opens the device's serial port, walks the specification section by section
 (``cip_ros.device.conformance``) and prints one line per check, PASS, FAIL or SKIP with
-the section and what was seen, then a summary; the exit code is 0 only when every check
-that ran passed (the summary counts the ones skipped, and says why each was), 1 when one
-failed, 2 for a bad option.
+the section and what was seen, then a summary. The exit code is 0 only when every check
+passed; 3 when none failed but some were skipped (the summary says why each was: the
+device is not checked in full); 1 when one failed; 2 for a bad option.
 
 The checks that need the outputs enabled (ARM accepted, COMMAND timing, the command
 timeout's ramp, DISARM, a silent host at speed) move the cart by positive steps and back
@@ -33,6 +33,9 @@ from cip_ros.core.errors import CipError
 from cip_ros.core.scenarios import config_dir
 from cip_ros.device.checks import firmware_text
 from cip_ros.device.conformance import Plan, report_lines, run_checks, summary
+
+EXIT_INCOMPLETE = 3
+"""No check failed, but some were skipped: the device is not checked in full."""
 
 
 class Console:
@@ -116,10 +119,12 @@ def main(argv: list[str] | None = None) -> int:
             'device': None if identity is None else {
                 **identity._asdict(), 'firmware': firmware_text(identity)},
             'checks': [c._asdict() for c in results], **counts,
-            'ok': counts['fail'] == 0}, indent=1))
+            'ok': counts['fail'] == 0, 'complete': counts['skip'] == 0}, indent=1))
     else:
         print('\n'.join(report_lines(results, args.port)))
-    return 0 if counts['fail'] == 0 else 1
+    if counts['fail']:
+        return 1
+    return EXIT_INCOMPLETE if counts['skip'] else 0
 
 
 if __name__ == '__main__':

@@ -159,15 +159,16 @@ def test_the_executable_reports_text_and_json_and_its_exit_code(tmp_path: Path) 
     with device(tmp_path) as rig:
         text = _rig_check(rig.path, '--no-motion')
         document = _rig_check(rig.path, '--travel-mm', '20', '--yes', '--json')
-    assert text.returncode == 0, text.stdout + text.stderr
+    assert text.returncode == 3, text.stdout + text.stderr  # none failed, motion skipped
     lines = text.stdout.splitlines()
     assert lines[-1].startswith(f'rig_check {rig.path}: ') and ' 0 failed' in lines[-1]
     assert any(line.startswith('SKIP  6.4 ') and '--travel-mm' in line for line in lines)
     assert all(line[:4] in (PASS, FAIL, SKIP) for line in lines[:-1])
-    assert document.returncode == 0, document.stdout + document.stderr
+    assert document.returncode == 3, document.stdout + document.stderr  # operator's skipped
     report = json.loads(document.stdout)
     assert report['ok'] and report['fail'] == 0 and report['device']['firmware_id'] == \
         'cip-virtual-rig'
+    assert report['complete'] is False and report['skip'] == 2
     assert {c['verdict'] for c in report['checks']} <= {PASS, SKIP}
     with device(tmp_path, '--late-commands') as rig:
         bad = _rig_check(rig.path, '--travel-mm', '20', '--yes')

@@ -168,7 +168,9 @@ def test_the_executable_reports_text_and_json_and_its_exit_code(tmp_path: Path) 
     report = json.loads(document.stdout)
     assert report['ok'] and report['fail'] == 0 and report['device']['firmware_id'] == \
         'cip-virtual-rig'
-    assert report['complete'] is False and report['skip'] == 2
+    # The operator's two, and ARM before any CONFIG: the first run configured the device.
+    skipped = sorted(c['section'] for c in report['checks'] if c['verdict'] == SKIP)
+    assert report['complete'] is False and skipped == ['5.2', '6.1', '6.6'], skipped
     assert {c['verdict'] for c in report['checks']} <= {PASS, SKIP}
     with device(tmp_path, '--late-commands') as rig:
         bad = _rig_check(rig.path, '--travel-mm', '20', '--yes')

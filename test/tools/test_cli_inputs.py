@@ -368,6 +368,23 @@ def tool_cases() -> list[Case]:
         Case('virtual_rig', 'trace_is_a_folder', ('--trace', '{in}/a_folder.yaml'),
              ('a_folder.yaml',), 2),
     ]
+
+    cases += [
+        Case('rig_check', 'no_port', (), ('port',), 2),
+        Case('rig_check', 'neither_travel_nor_no_motion', ('{in}/a_file',),
+             ('--travel-mm', '--no-motion'), 2),
+        Case('rig_check', 'travel_out_of_range', ('--travel-mm', '1e9', '{in}/a_file'),
+             ('1e9', '[1, 1000]'), 2),
+        Case('rig_check', 'wait_out_of_range', ('--no-motion', '--wait-s', '-1', '{in}/a_file'),
+             ('--wait-s', '-1', '600'), 2),
+        Case('rig_check', 'config_missing', ('--no-motion', '--config', '{in}/missing.yaml',
+                                             '{in}/a_file'), ('missing.yaml', 'No such file'), 2),
+        # A port that is not there is check 1's failure, reported as such (exit 1).
+        Case('rig_check', 'port_missing', ('--no-motion', '{in}/no_such_tty'),
+             ('no_such_tty', 'No such file'), 1),
+        Case('rig_check', 'port_is_a_folder', ('--no-motion', '{in}/a_folder.yaml'),
+             ('a_folder.yaml', 'Is a directory'), 1),
+    ]
     return cases
 
 

@@ -151,9 +151,11 @@ class BagWriter:
         time or wall-clock time has passed since the last flush (s). A SIGKILL loses at
         most about this much data. Must be > 0.
     compression : {'none', 'zstd'}
-        zstd compression of the MCAP chunks (a quarter of the size for the loop's
-        messages, at no measurable CPU cost: ``benchmarks/bench_bag_writer.py``).
-        sqlite3 bags have no chunks and take only ``none``.
+        Compression of the MCAP chunks: ``zstd`` compresses each chunk as it is flushed,
+        at zstd level 1 (rosbag2's ``zstd_fast`` preset). The compression is MCAP's own,
+        inside the file, so metadata.yaml's ``compression_format`` stays empty. sqlite3
+        bags have no chunks and take only ``none``. Sizes and CPU time are in
+        docs/benchmarks.md (``benchmarks/bench_bag_writer.py``).
     typestore : Typestore, optional
         Where message definitions come from (default: :func:`ros_typestore`).
     on_failure : callable, optional

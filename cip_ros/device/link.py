@@ -35,6 +35,7 @@ from typing import Any, NamedTuple
 
 import serial  # type: ignore[import-untyped]
 
+from cip_ros.core.scheduling import LOOP_THREADS
 from cip_ros.device.codec import decode_payload, encode, FrameBuffer, STATE_FAST, unframe
 from cip_ros.device.errors import (
     CrcError,
@@ -397,6 +398,16 @@ class SerialLink:
             self._ready.notify()
 
     def _run(self) -> None:
+        # A STATE waits in this thread before the loop sees it: it runs at the loop's
+        # scheduling (the process's real-time set-up, when there is one).
+        tid = threading.get_native_id()
+        LOOP_THREADS.join(f'the serial reader of {self.port}')
+        try:
+            self._read_loop()
+        finally:
+            LOOP_THREADS.forget(tid)
+
+    def _read_loop(self) -> None:
         port = self._serial
         fd = getattr(port, 'fd', None)
         abort = getattr(port, 'pipe_abort_read_r', None)

@@ -8,6 +8,7 @@
         <topics publish="ALLOW">
           <topic>encoder/counts</topic>
           <topic>ground_truth/state</topic>
+          <topic>device/armed</topic>
           <topic>/clock</topic>
           <topic>/diagnostics</topic>
           <topic>/rosout</topic>
@@ -31,6 +32,7 @@
         <profile ns="/cip" node="rig_bridge">
         <topics publish="ALLOW">
           <topic>encoder/counts</topic>
+          <topic>device/armed</topic>
           <topic>~/transition_event</topic>
           <topic>/diagnostics</topic>
           <topic>/rosout</topic>
@@ -111,6 +113,7 @@
         </topics>
         <topics subscribe="ALLOW">
           <topic>state_estimate</topic>
+          <topic>device/armed</topic>
           <topic>/diagnostics</topic>
           <topic>/clock</topic>
         </topics>
@@ -139,6 +142,7 @@
           <topic>command</topic>
           <topic>joint_states</topic>
           <topic>controller/armed</topic>
+          <topic>device/armed</topic>
           <topic>/clock</topic>
         </topics>
         <services reply="ALLOW">

@@ -14,8 +14,11 @@
 Priority: when this user may raise priorities (root), the virtual device runs at
 ``chrt -f DEVICE_RT_PRIORITY`` (a rig's device is a microcontroller: nothing else runs on
 it, its ticks are never late) and the host's processes (the bridge, the loop) at
-``nice -n HOST_NICE``, as a rig's host runs its loop at a raised priority; otherwise at the
-normal priority. On a machine shared with other work the 1 kHz loop over the pty
+``nice -n HOST_NICE``; where the machine allows real-time scheduling the host's graphs
+also get their own real-time set-up, ``realtime.priority`` = ``LOOP_RT_PRIORITY``
+(:func:`realtime_parameters`), below the device's, as a user turns it on. Otherwise
+they run at the normal priority, and a test that then starves says so (``NO_REAL_TIME``).
+On a machine shared with other work the 1 kHz loop over the pty
 otherwise waits for the CPU for milliseconds at a time, and the device, which does not
 wait, holds stale rates and stops the cart on its timeout. The graph tests' figures are
 read on the device's clock either way.
@@ -35,6 +38,7 @@ import time
 
 from cip_ros.core.config import Config
 from cip_ros.core.records import PlantState
+from cip_ros.core.scheduling import real_time_allowed
 from cip_ros.device.trace import TraceFollower, TraceRow
 from cip_ros.device.virtual import DeviceCore, Faults, Reported, VirtualRig
 
@@ -48,6 +52,12 @@ HOST_NICE = -10
 DEVICE_RT_PRIORITY = 20
 """The SCHED_FIFO priority of the virtual device, when it may be raised (it sleeps
 between ticks: at most a few per cent of a core)."""
+LOOP_RT_PRIORITY = 10
+"""``realtime.priority`` of the host's graphs where the machine allows real time."""
+NO_REAL_TIME = ('this machine refuses SCHED_FIFO to the tests (no CAP_SYS_NICE, RLIMIT_RTPRIO '
+                '0; docs/realtime.md says how to grant it), so the loop runs at the normal '
+                'priority and a busy machine starves it')
+"""The reason a timing test gives when it starved without real-time scheduling."""
 MODULES = {'rig_bridge': 'cip_ros.nodes.rig_bridge', 'rig_graph': 'cip_ros.nodes.rig_graph',
            'virtual_rig': 'cip_ros.tools.virtual_rig'}
 
@@ -166,6 +176,16 @@ def device_priority() -> list[str]:
     if os.geteuid() == 0 and shutil.which('chrt') is not None:
         return ['chrt', '-f', str(DEVICE_RT_PRIORITY)]
     return prioritized()
+
+
+def realtime_parameters() -> dict[str, int]:
+    """The real-time set-up of a host's graph: on where this machine allows it."""
+    return {'realtime.priority': LOOP_RT_PRIORITY} if real_time_allowed() else {}
+
+
+def realtime_args() -> list[str]:
+    """:func:`realtime_parameters` as ``-p name:=value`` arguments."""
+    return [a for k, v in realtime_parameters().items() for a in ('-p', f'{k}:={v}')]
 
 
 def command_line(executable: str) -> list[str]:

@@ -63,6 +63,11 @@ class SlidingSurfaceDesign:
     residual: NDArray[np.float64]
     sliding_poles: NDArray[np.complex128]
 
+    @property
+    def gains(self) -> dict[str, list[float]]:
+        """The design as the controller publishes it: ``gains.k`` (eq. 14), ``gains.c``."""
+        return {'gains.k': [float(v) for v in self.lqr.k], 'gains.c': [float(v) for v in self.c]}
+
 
 #: A pole counts as stable when its real part is below -STABILITY_MARGIN times the largest
 #: pole magnitude (at least 1 1/s): see :func:`is_stable`.
@@ -145,3 +150,17 @@ def design_sliding_surface(model: PhysicalParameters,
         raise DesignError(f'sliding dynamics on s = 0 are not stable: poles {_poles(sliding)}')
     _LOG.debug('sliding surface c = %s, residual c A_g - k = %s', c, c_a - lqr.k)
     return SlidingSurfaceDesign(lqr, c, c_b, c_a, c_a - lqr.k, sliding)
+
+
+def design_configuration(model: PhysicalParameters,
+                         tuning: ControllerConfig) -> SlidingSurfaceDesign:
+    """Both designs of a configuration, or a DesignError that names its weights.
+
+    The sliding surface needs the LQR gain, so one design serves both laws: a later switch
+    of ``controller_type`` never meets an undesignable law.
+    """
+    try:
+        return design_sliding_surface(model, tuning)
+    except DesignError as err:
+        raise DesignError(f'no design for q_diag = {list(tuning.q_diag)}, r = {tuning.r} '
+                          f'with this model.*: {err}') from err

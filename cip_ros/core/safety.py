@@ -30,13 +30,21 @@ from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 import math
+from typing import Any
 
 from cip_ros.core.config import SafetyConfig
 from cip_ros.core.errors import ConfigError, MessageError
+from cip_ros.core.health import Health
 from cip_ros.core.records import PlantState
 
 SCHEDULING_MARGIN_S = 0.1
 """Allowance for timer gaps and process scheduling in ``stop_time_bound_s`` (s)."""
+
+
+TELL_S = 0.1
+"""After a device (or the simulated pulse generator) stopped the cart on its own, it is
+not armed again for this long (s): the loop hears of it first (``device/armed`` false),
+so a command from a loop that has not yet heard cannot arm it again."""
 
 
 def check_stamp_order(stamp_ns: int, last_ns: int) -> None:
@@ -332,6 +340,15 @@ class ArmingSupervisor:
         self.state, self.armed = ArmState.TRIPPED, False
         self.reason = reason
         self.trips += 1
+
+    def status(self) -> tuple[Health, str, list[tuple[str, Any]]]:
+        """Armed OK, disarmed WARN, tripped ERROR: level, message with the reason, values."""
+        level = {ArmState.ARMED: Health.OK, ArmState.DISARMED: Health.WARN,
+                 ArmState.TRIPPED: Health.ERROR}[self.state]
+        message = self.state.value if self.armed else f'{self.state.value}: {self.reason}'
+        return level, message, [('armed', self.armed), ('state', self.state.value),
+                                ('reason', self.reason), ('trips', self.trips),
+                                ('arms', self.arms)]
 
 
 def _trip_reason(state: PlantState, limits: ArmingLimits, rail: RailGuard) -> str | None:

@@ -91,7 +91,7 @@ class StepperDriver:
 
 
 class CartDrive:
-    """The stepper driver's decisions for one sample, ROS-free.
+    r"""The stepper driver's decisions for one sample, ROS-free.
 
     A command plus the matched disturbance d_m(t) of the sample becomes pulses within the
     rate and acceleration limits (:class:`StepperDriver`); a command that would carry the
@@ -99,6 +99,10 @@ class CartDrive:
     (:class:`cip_ros.core.safety.RailGuard`). The position it judges by is the driver's own
     (issued microsteps), referenced to the cart encoder at the first sample and again
     whenever the encoder says the cart is elsewhere (:meth:`track`: lost steps).
+
+    When the device stopped the cart on its own, the drive :meth:`hold`\ s: its velocity is
+    the device's standstill, and until it follows a command again its position is the
+    encoder's at every tracked sample (the cart may still be ramping to rest).
     """
 
     def __init__(self, config: StepperConfig, dt_s: float, rail: RailGuard,
@@ -109,6 +113,7 @@ class CartDrive:
         self._m_per_microstep = 1.0 / config.microsteps_per_m
         self._offset_m = 0.0
         self.referenced = False
+        self.holding = False
         self.rereferences = 0
         self.braked_samples = 0
         self.limited_samples = 0
@@ -130,14 +135,23 @@ class CartDrive:
         Returns the difference (encoder - issued, m) when it did, else None.
         """
         error = encoder_position_m - self.position_m
+        if self.holding:
+            self.reference(encoder_position_m)
+            return None
         if abs(error) <= tolerance_m:
             return None
         self.reference(encoder_position_m)
         self.rereferences += 1
         return error
 
+    def hold(self) -> None:
+        """The device stopped the cart on its own: take its standstill, follow the encoder."""
+        self.driver.velocity_m_s = 0.0
+        self.holding = True
+
     def follow(self, acceleration_m_s2: float, t_s: float) -> tuple[StepperCommand, float, bool]:
         """One sample of a command at sample time ``t_s``: (pulses, d_m, braked at the rail)."""
+        self.holding = False
         driver = self.driver
         d = self.disturbance(t_s)
         if self.rail.must_brake(self.position_m, driver.next_velocity(acceleration_m_s2 + d)):

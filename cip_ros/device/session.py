@@ -47,6 +47,8 @@ from typing import Any, NamedTuple
 
 from cip_ros.core.config import Config
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import Health
+from cip_ros.core.safety import TELL_S
 from cip_ros.core.stats import LatencyHistogram
 from cip_ros.device.checks import (
     check_identity,
@@ -91,6 +93,9 @@ SAMPLES_KEPT = 512
 """Samples remembered for commands and positions to name (0.5 s at 1 kHz)."""
 COMMANDS_KEPT = 256
 """COMMANDs remembered until a STATE reports them applied."""
+FUTILE_REARMS = 3
+"""Re-ARMs in a row that end in the device's idle timeout before the session stops
+re-arming and waits for the operator (the loop cannot answer a fresh STATE in time)."""
 LOOP_FLAGS = (Status.RATE_LIMITED, Status.ACCEL_LIMITED, Status.DIRECTION_BLOCKED,
               Status.COMMAND_STALE, Status.LATE_TICK)
 """Status bits counted as faults of the loop (spec 7.3) or of the device's timing."""
@@ -104,7 +109,13 @@ LOOP_FLAG_MEANINGS = {
     'LATE_TICK': "the device started a tick late (its own timing, not the loop's)"}
 """What each status bit of LOOP_FLAGS says about the loop, for its log line (spec 7.3)."""
 STOPPED_STATUS = Status.END_STOP_NEG | Status.END_STOP_POS | Status.DRIVER_FAULT
-WARN_COUNTERS = ('commands_refused', 'commands_not_armed', 'device_timeouts', 'RATE_LIMITED',
+COUNTERS = ('commands_sent', 'commands_applied', 'commands_refused', 'commands_not_armed',
+            'commands_duplicate', 'commands_expired', 'arms', 'rearms', 'arm_refusals',
+            'device_timeouts', 'idle_timeouts', 'rx_errors', 'commands_dropped', 'states',
+            'lost_steps', 'device_resets')
+"""The session's counters (its diagnostics, in this order)."""
+WARN_COUNTERS = ('commands_refused', 'commands_not_armed', 'commands_expired',
+                 'device_timeouts', 'RATE_LIMITED',
                  'ACCEL_LIMITED', 'DIRECTION_BLOCKED', 'COMMAND_STALE', 'lost_steps',
                  'device_resets', 'dropped_unknown_type', 'dropped_duplicate',
                  'dropped_reordered', 'dropped_time_reversed')
@@ -215,13 +226,12 @@ class RigSession:
         self.failure: str | None = None
         self.streaming = False
         """Samples are made and commands sent (the node is active)."""
-        self.checks = CommandCheck(config.stepper.max_velocity_m_s,
-                                   config.stepper.microsteps_per_m, TICK_US * 1e-6)
-        self.direction = DirectionCheck(config.stepper.microsteps_per_m,
-                                        config.rig.direction_check_m)
-        self.tracker = RateTracker(config.stepper.microsteps_per_m,
-                                   config.stepper.max_acceleration_m_s2, TICK_US * 1e-6)
-        self.steps_check = LostStepsCheck(config.stepper.microsteps_per_m)
+        stepper, tick_s = config.stepper, TICK_US * 1e-6
+        self.checks = CommandCheck(stepper.max_velocity_m_s, stepper.microsteps_per_m, tick_s)
+        self.direction = DirectionCheck(stepper.microsteps_per_m, rig.direction_check_m)
+        self.tracker = RateTracker(stepper.microsteps_per_m, stepper.max_acceleration_m_s2,
+                                   tick_s)
+        self.steps_check = LostStepsCheck(stepper.microsteps_per_m)
         self.latency = LatencyWindow()
         self.events: deque[tuple[int, str]] = deque(maxlen=64)
         """(logging level, text) of what happened, for the node to log."""
@@ -238,12 +248,15 @@ class RigSession:
         self._arming_since_ns = 0
         self._arm_after_ns = 0
         self._applied_since_arm = 0
+        # Whether the last ARM was the loop's (not the operator's); re-ARMs in a row that
+        # ended in an idle timeout.
+        self._rearmed, self._futile_rearms, self._stopped_ns = False, 0, 0
+        self.stopped: str | None = None
+        """Why the device stopped the cart on its own (its command timeout), until armed."""
+        self.held: str | None = None
+        """Why the session no longer re-arms by itself (FUTILE_REARMS), until :meth:`arm`."""
         self._accel_per_tick = self.limits.accel_steps_s2  # millisteps/s per tick
-        self.counters = dict.fromkeys((
-            'commands_sent', 'commands_applied', 'commands_refused', 'commands_not_armed',
-            'commands_duplicate', 'arms', 'rearms', 'arm_refusals', 'device_timeouts',
-            'idle_timeouts', 'rx_errors', 'commands_dropped', 'states', 'lost_steps',
-            'device_resets'), 0)
+        self.counters = dict.fromkeys(COUNTERS, 0)
         self.flag_counts = {f.name: 0 for f in LOOP_FLAGS if f.name}
         self._flags_logged = 0  # LOOP_FLAGS bits logged since the last ARM
         self.reset: str | None = None
@@ -503,6 +516,11 @@ class RigSession:
     def _armed(self, rearm: bool) -> None:
         self.counters['rearms' if rearm else 'arms'] += 1
         self._applied_since_arm = 0
+        self._rearmed = rearm
+        self.stopped = None
+        if not rearm:  # the operator's ARM: the session may re-arm again
+            self._futile_rearms = 0
+            self.held = None
         self._flags_logged = 0
         self.checks.restart()
         self.tracker.restart()
@@ -525,6 +543,7 @@ class RigSession:
         self._requests.clear()
         self._arming = None
         self._last_command = None
+        self.stopped = None
         self._device_rx_errors = self._device_dropped = None
         self.checks.restart()
         self.tracker.restart()
@@ -564,6 +583,7 @@ class RigSession:
             self.clock.add_host_to_device(tx_ns, s.command_rx_us)
             self.counters['commands_applied'] += 1
             self._applied_since_arm += 1
+            self._futile_rearms = 0
         if not s.status & _OUTPUTS_ENABLED:
             self.direction.restart()
             self.steps_check.restart()
@@ -608,20 +628,34 @@ class RigSession:
             self._fail(f'the cart reached the {side} end stop: the device stopped it '
                        f'(rig.end_stop_mode = {self.config.rig.end_stop_mode})')
         if new & Fault.COMMAND_TIMEOUT:
-            if self._applied_since_arm == 0:
-                self.counters['idle_timeouts'] += 1
+            self._timed_out(s)
+        if previous.mode != s.mode:
+            self.events.append((logging.INFO, f'device mode {DeviceMode(s.mode).name}'))
+
+    def _timed_out(self, s: State) -> None:
+        """The device's command timeout: after an ARM (idle) or after commands flowed."""
+        timeout = self.config.rig.command_timeout_s
+        if self._applied_since_arm == 0:
+            self.counters['idle_timeouts'] += 1
+            if self._rearmed:
+                self._futile_rearms += 1
+            if self._futile_rearms >= FUTILE_REARMS and self.held is None:
+                self.held = (f'{self._futile_rearms} re-ARMs in a row saw no command arrive '
+                             f'within rig.command_timeout_s = {timeout:g} s: the loop '
+                             f'cannot answer a fresh STATE in time (a busy host?); not '
+                             f'arming again until the operator does (deactivate, activate)')
+                self.events.append((logging.ERROR, self.held))
+            elif self.held is None:
                 self.events.append((logging.INFO, 'no command within rig.command_timeout_s of '
                                                   'the ARM: the device disarmed itself; the '
                                                   'first stepper command arms it again'))
-            else:
-                self.counters['device_timeouts'] += 1
-                timeout = self.config.rig.command_timeout_s
-                self.events.append((logging.WARNING, f'the stepper commands stopped for '
-                                    f'rig.command_timeout_s = {timeout:g} s: the device ramps '
-                                    f'the cart to rest from '
-                                    f'{abs(s.rate_millisteps_s) / 1e3:.0f} steps/s'))
-        if previous.mode != s.mode:
-            self.events.append((logging.INFO, f'device mode {DeviceMode(s.mode).name}'))
+            return
+        self.counters['device_timeouts'] += 1
+        self._stopped_ns = self.link.clock_ns()
+        self.stopped = (f'the stepper commands stopped for rig.command_timeout_s = '
+                        f'{timeout:g} s: the device ramps the cart to rest from '
+                        f'{abs(s.rate_millisteps_s) / 1e3:.0f} steps/s')
+        self.events.append((logging.WARNING, self.stopped))
 
     def _fail(self, reason: str) -> None:
         if self.failure is None:
@@ -650,6 +684,9 @@ class RigSession:
         sample = self._latched(stamp_ns) or (self._samples[-1] if self._samples else None)
         if sample is None:
             return 'no sample has come from the device yet'
+        if self._expired(sample):  # the device would refuse it as COMMAND_STALE (7.3)
+            self.counters['commands_expired'] += 1
+            return None
         armed = self._device_armed()
         if not armed:  # a new ARM starts a new reference for the totals
             self.checks.restart()
@@ -692,6 +729,23 @@ class RigSession:
         self.counters['commands_sent'] += 1
         return None
 
+    def _expired(self, sample: _Latched) -> bool:
+        """Whether a COMMAND answering ``sample`` would arrive after its expiry."""
+        state = self.state
+        assert state is not None
+        age_us = diff_u32(state.t_us, sample.t_us) + \
+            (self.link.clock_ns() - self.state_rx_ns) // 1000
+        return age_us >= self.limits.command_timeout_us
+
+    @property
+    def following(self) -> bool:
+        """Whether the device follows the loop's commands now (``device/armed``).
+
+        Streaming, without a failure, and neither stopped on its own nor held.
+        """
+        return self.streaming and self.failure is None and self.stopped is None and \
+            self.held is None
+
     def _device_armed(self) -> bool:
         state = self.state
         return self._arming is not None or (state is not None and state.mode == _ARMED)
@@ -702,11 +756,17 @@ class RigSession:
         assert state is not None
         # Idle: no command was applied since the last ARM, so the loop is only starting.
         idle = self._applied_since_arm == 0
+        if self.held is not None:
+            return f'the device is not armed: {self.held}'
         if not (self.config.rig.rearm or idle):
             return 'the device stopped on its command timeout and rig.rearm = false'
         problem = arm_problem(state)
         if problem is None and now - self.state_rx_ns > FRESH_S * 1e9:
             problem = f'the newest STATE is {(now - self.state_rx_ns) * 1e-6:.1f} ms old'
+        if problem is None and self.stopped is not None and \
+                now - self._stopped_ns < TELL_S * 1e9:
+            problem = (f'the device stopped the cart {(now - self._stopped_ns) * 1e-6:.0f} ms '
+                       f'ago; the loop is told first (device/armed false)')
         if problem is None and now < self._arm_after_ns:
             problem = 'the device refused the last ARM less than 0.1 s ago'
         if problem is None and not idle and abs(rate_millisteps_s) > self._accel_per_tick:
@@ -782,6 +842,34 @@ class RigSession:
             out += [('clock_drift_ppm', estimate.drift_ppm),
                     ('clock_uncertainty_us', estimate.uncertainty_ns * 1e-3)]
         return out
+
+
+def bridge_status(session: RigSession | None, lifecycle: str, device_error: str | None,
+                  after_reset: str | None) -> tuple[Health, str, list[tuple[str, Any]]]:
+    """The bridge's health: level, message, values.
+
+    ERROR after a device error or while the device does not follow the loop
+    (:attr:`RigSession.stopped`, :attr:`RigSession.held`); WARN when limits acted or
+    commands were refused since the last report (:meth:`RigSession.grown`).
+    """
+    values: list[tuple[str, Any]] = [('lifecycle_state', lifecycle),
+                                     *(session.values() if session is not None else ())]
+    if device_error is not None:
+        return Health.ERROR, device_error, values
+    if session is None:
+        return Health.OK, 'unconfigured: no device', values
+    if lifecycle != 'active':
+        return (Health.WARN, f'inactive: {after_reset}', values) if after_reset \
+            else (Health.OK, 'inactive: connected, the device disarmed', values)
+    stopped = session.held or session.stopped
+    if stopped is not None:
+        return Health.ERROR, f'active, the device does not follow the loop: {stopped}', values
+    mode = dict(values).get('device_mode', 'n/a')
+    grown = session.grown()
+    if grown:
+        return Health.WARN, f'active, device {mode}; since the last report: ' \
+                            f'{", ".join(grown)}', values
+    return Health.OK, f'active, device {mode}', values
 
 
 def arm_problem(state: State) -> str | None:

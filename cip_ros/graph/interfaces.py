@@ -32,6 +32,7 @@ from cip_ros.graph.topics import (
     BRIDGE_LIFECYCLE,
     CLOCK_TOPIC,
     COMMAND,
+    DEVICE_ARMED,
     DIAGNOSTICS,
     DISARM,
     DISTURBANCE,
@@ -138,12 +139,14 @@ _CLOCK = Sub(CLOCK_TOPIC, 'status', when='lockstep')
 INTERFACES: dict[str, NodeInterfaces] = {
     'plant_sim': NodeInterfaces(
         publishes=(Pub(ENCODER_COUNTS, 'loop_publisher'), Pub(TRUE_STATE, 'loop_publisher'),
-                   Pub(CLOCK_TOPIC, 'status', when='lockstep'), _STATUS),
+                   Pub(DEVICE_ARMED, 'latched'), Pub(CLOCK_TOPIC, 'status', when='lockstep'),
+                   _STATUS),
         subscribes=(_loop_input(STEPPER_COMMAND), Sub(PUSH, 'input'),
                     Sub(RECORDER_PROGRESS, 'latched', when='lockstep')),
         runtime_changes=False),
     'rig_bridge': NodeInterfaces(
         publishes=(Pub(ENCODER_COUNTS, 'loop_publisher', when='active'),
+                   Pub(DEVICE_ARMED, 'latched'),
                    Pub(TRANSITION_EVENT, 'status'), _STATUS),
         subscribes=(_loop_input(STEPPER_COMMAND), _loop_input(JOINT_POSITIONS)),
         serves=(BRIDGE_LIFECYCLE,)),
@@ -157,7 +160,7 @@ INTERFACES: dict[str, NodeInterfaces] = {
     'controller': NodeInterfaces(
         publishes=(Pub(COMMAND, 'loop_publisher'), Pub(SURFACE, 'loop_publisher'),
                    Pub(ARMED, 'latched'), _STATUS),
-        subscribes=(_loop_input(STATE_ESTIMATE),
+        subscribes=(_loop_input(STATE_ESTIMATE), Sub(DEVICE_ARMED, 'latched'),
                     Sub(DIAGNOSTICS, 'status', when='safety.stop_on_record_loss'), _CLOCK),
         serves=(ARM, DISARM)),
     'stepper_driver': NodeInterfaces(
@@ -165,7 +168,7 @@ INTERFACES: dict[str, NodeInterfaces] = {
                    Pub(APPLIED_ACCELERATION, 'loop_publisher'),
                    Pub(DISTURBANCE, 'loop_publisher'), _STATUS),
         subscribes=(_loop_input(COMMAND), _loop_input(JOINT_POSITIONS),
-                    Sub(ARMED, 'latched'), _CLOCK)),
+                    Sub(ARMED, 'latched'), Sub(DEVICE_ARMED, 'latched'), _CLOCK)),
     'recorder': NodeInterfaces(
         publishes=(Pub(RECORDER_PROGRESS, 'latched', when='lockstep'), _STATUS),
         subscribes=(*(Sub(t, 'recorder') for t in (*LOOP_TOPICS, SURFACE)),

@@ -87,6 +87,12 @@ ARMED = Topic(
     'controller/armed', BOOL,
     'whether the controller commands: the stepper driver follows commands only while it is '
     'true', rate='on change', others='monitoring')
+DEVICE_ARMED = Topic(
+    'device/armed', BOOL,
+    'whether the device follows the stepper commands (rig_bridge; plant_sim for its pulse '
+    'generator): false once it stopped the cart on its own (its command timeout) or was '
+    'disarmed, true again once armed; while it is false the controller trips and the '
+    'stepper driver holds', rate='on change', others='monitoring')
 CLOCK_TOPIC = Topic(
     '/clock', CLOCK, 'simulated time (lock-step): the stamp of the current sample',
     rate='every 5 ms of simulated time')
@@ -113,8 +119,8 @@ TRANSITION_EVENT = Topic(
 LOOP_TOPICS = (ENCODER_COUNTS, JOINT_POSITIONS, STATE_ESTIMATE, COMMAND, STEPPER_COMMAND,
                APPLIED_ACCELERATION, DISTURBANCE, TRUE_STATE)
 """Every per-sample topic, in loop order (recorded at the sample rate)."""
-ALL_TOPICS = (*LOOP_TOPICS, SURFACE, ARMED, CLOCK_TOPIC, DIAGNOSTICS, RECORDER_PROGRESS, PUSH,
-              TRANSITION_EVENT)
+ALL_TOPICS = (*LOOP_TOPICS, SURFACE, ARMED, DEVICE_ARMED, CLOCK_TOPIC, DIAGNOSTICS,
+              RECORDER_PROGRESS, PUSH, TRANSITION_EVENT)
 
 
 class Service(NamedTuple):

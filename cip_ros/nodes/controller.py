@@ -8,8 +8,9 @@ cannot be computed is refused and the old controller runs on.
 
 Safety (cip_ros.core.safety.ArmingSupervisor; docs/safety.md): it commands only while
 armed, and says so on ``controller/armed``. It trips on a fall, a stopping point beyond
-the soft limits, a stale state (real time) and, with ``safety.stop_on_record_loss``, a
-recorder that cannot write. ``~/arm`` re-arms only from a safe state; ``~/disarm`` stops.
+the soft limits, a stale state (real time), a device that stopped following the stepper
+commands (``device/armed`` false) and, with ``safety.stop_on_record_loss``, a recorder
+that cannot write. ``~/arm`` re-arms only from a safe state; ``~/disarm`` stops.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import time
 from typing import Any, NamedTuple
 
 from diagnostic_msgs.msg import DiagnosticArray
+from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
 from cip_ros.core.config import Config
@@ -28,8 +30,8 @@ from cip_ros.core.controllers import (
     make_controller,
     transferred,
 )
-from cip_ros.core.design import design_sliding_surface, SlidingSurfaceDesign
-from cip_ros.core.errors import ConfigError, DesignError, MessageError
+from cip_ros.core.design import design_configuration, SlidingSurfaceDesign
+from cip_ros.core.errors import ConfigError, MessageError
 from cip_ros.core.health import Health
 from cip_ros.core.records import PlantState
 from cip_ros.core.safety import (
@@ -38,7 +40,16 @@ from cip_ros.core.safety import (
     ArmState,
     Watchdog,
 )
-from cip_ros.graph.topics import ARM, ARMED, COMMAND, DIAGNOSTICS, DISARM, STATE_ESTIMATE, SURFACE
+from cip_ros.graph.topics import (
+    ARM,
+    ARMED,
+    COMMAND,
+    DEVICE_ARMED,
+    DIAGNOSTICS,
+    DISARM,
+    STATE_ESTIMATE,
+    SURFACE,
+)
 from cip_ros.ros import conversions as conv
 from cip_ros.ros.base import CipNode
 from cip_ros.ros.diagnostics import NodeStatus
@@ -58,7 +69,6 @@ class Setup(NamedTuple):
 
     law: Law
     design_key: tuple[Any, ...]
-    gains: dict[str, list[float]]
     limits: ArmingLimits
     surface: SlidingSurfaceDesign
     """The design of the configuration (its LQR gain serves the ILQR): made once."""
@@ -91,6 +101,7 @@ class ControllerNode(CipNode):
         self._surface_out = conv.SurfaceOut()
         self.armed_pub = self.publisher(ARMED)
         self.subscribe(STATE_ESTIMATE, self._on_state, raw=True)
+        self.subscribe(DEVICE_ARMED, self._on_device_armed)
         self.serve(ARM, self._on_arm)
         self.serve(DISARM, self._on_disarm)
         if config.safety.stop_on_record_loss:
@@ -113,19 +124,11 @@ class ControllerNode(CipNode):
                 raise ConfigError(refusal)
         if self.law is not None and key == self.params.prepared.design_key:
             return self.params.prepared._replace(limits=limits)
-        try:
-            # Both designs: the sliding surface needs the LQR gain, and a later switch of
-            # controller_type must not meet an undesignable law.
-            surface = design_sliding_surface(config.model, config.controller)
-        except DesignError as err:
-            raise DesignError(f'no design for q_diag = {list(config.controller.q_diag)}, '
-                              f'r = {config.controller.r} with this model.*: {err}') from err
+        surface = design_configuration(config.model, config.controller)
         state = self._last_state if self.law is not None else None
         law = transferred(config.controller.controller_type, config.model, config.controller,
                           config.dt_s, state, self._last_command, surface)
-        gains = {'gains.k': [float(v) for v in surface.lqr.k],
-                 'gains.c': [float(v) for v in surface.c]}
-        return Setup(law, key, gains, limits, surface)
+        return Setup(law, key, limits, surface)
 
     def _apply(self, config: Config, setup: Setup) -> None:
         self.supervisor.set_limits(setup.limits)
@@ -136,11 +139,12 @@ class ControllerNode(CipNode):
         if setup.law is self.law:
             return
         self.law = setup.law
-        self.params.publish_computed(setup.gains)
+        gains = setup.surface.gains
+        self.params.publish_computed(gains)
         self.get_logger().info(
             f'{config.controller.controller_type} designed: k = '
-            f'{[round(v, 4) for v in setup.gains["gains.k"]]}, c = '
-            f'{[round(v, 4) for v in setup.gains["gains.c"]]}, alpha = '
+            f'{[round(v, 4) for v in gains["gains.k"]]}, c = '
+            f'{[round(v, 4) for v in gains["gains.c"]]}, alpha = '
             f'{config.controller.alpha}')
 
     # Per sample ----------------------------------------------------------------------
@@ -171,8 +175,7 @@ class ControllerNode(CipNode):
         out = self.law.step(state)
         u = out.acceleration_m_s2
         if not math.isfinite(u):
-            supervisor.trip(f'controller output {u!r} m/s^2 is not finite')
-            self._tripped()
+            self._tripped(f'controller output {u!r} m/s^2 is not finite')
             return
         self._last_command = u
         if self.surface_pub.get_subscription_count():
@@ -195,7 +198,9 @@ class ControllerNode(CipNode):
                                       f'{self.resolve_service_name("~/arm")}')
             self.publish_status()
 
-    def _tripped(self) -> None:
+    def _tripped(self, reason: str | None = None) -> None:
+        if reason is not None:  # else the supervisor tripped itself
+            self.supervisor.trip(reason)
         self.get_logger().error(f'tripped: {self.supervisor.reason}; no commands until '
                                 f're-armed through {self.resolve_service_name("~/arm")}')
         self._arm_state_changed()
@@ -226,6 +231,11 @@ class ControllerNode(CipNode):
         if supervisor.armed and not supervisor.check_fresh(self._state_age_s()):
             self._tripped()
 
+    def _on_device_armed(self, msg: Bool) -> None:
+        if not conv.msg_to_armed(msg) and self.supervisor.armed:
+            self._tripped('the device stopped following the stepper commands (device/armed '
+                          'false): the cart is not where the loop thinks')
+
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         try:
             reports = conv.msg_to_health(msg)
@@ -235,9 +245,8 @@ class ControllerNode(CipNode):
         for report in reports:
             if report.name == RECORDER_STATUS and report.level is Health.ERROR and \
                     self.supervisor.armed:
-                self.supervisor.trip(f'the recorder cannot write ({report.message}) and '
-                                     f'safety.stop_on_record_loss is true')
-                self._tripped()
+                self._tripped(f'the recorder cannot write ({report.message}) and '
+                              f'safety.stop_on_record_loss is true')
 
     def _on_arm(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         supervisor = self.supervisor
@@ -274,16 +283,10 @@ class ControllerNode(CipNode):
     # Diagnostics ---------------------------------------------------------------------
     def health(self) -> NodeStatus:
         """Armed OK, disarmed WARN, tripped ERROR, with the reason."""
-        supervisor = self.supervisor
-        level = {ArmState.ARMED: Health.OK, ArmState.DISARMED: Health.WARN,
-                 ArmState.TRIPPED: Health.ERROR}[supervisor.state]
-        message = supervisor.state.value if supervisor.armed else \
-            f'{supervisor.state.value}: {supervisor.reason}'
+        level, message, values = self.supervisor.status()
         age = self._state_age_s()
         return level, message, [
-            ('armed', supervisor.armed), ('state', supervisor.state.value),
-            ('reason', supervisor.reason), ('trips', supervisor.trips),
-            ('arms', supervisor.arms), ('dropped_samples', self.dropped_samples),
+            *values, ('dropped_samples', self.dropped_samples),
             ('state_age_ms', age * 1e3 if self.realtime else 'n/a'),
             ('controller_type', self.params.config.controller.controller_type)]
 

@@ -13,8 +13,9 @@ in ``cip_ros.sim.cycles`` (docs/time.md):
   ``RECORDER_LEAD_NS`` of it, so a recorder in a process of its own loses nothing.
 - ``realtime``: steps on a 1 kHz steady-clock timer at the newest stepper command, like
   the rig's pulse generator, whose command timeout (``safety.pulse_timeout_s``) ramps the
-  cart to a stop when the commands stop. Until a stepper command answers one of its
-  samples the pendulum is held at the initial state (``sim.hold_until_reply``).
+  cart to a stop when the commands stop and disarms it (``device/armed`` false, until a
+  command from rest). Until a stepper command answers one of its samples the pendulum
+  is held at the initial state (``sim.hold_until_reply``).
 
 Ground truth goes out on its own topic for analysis. ``push`` (std_msgs/Float64, at most
 ``PUSH_RATE_HZ`` a second) adds a change of theta_dot, a push on the pendulum.
@@ -36,6 +37,7 @@ from cip_ros.core.health import Health
 from cip_ros.core.scenarios import get_scenario, Scenario
 from cip_ros.graph.topics import (
     CLOCK_TOPIC,
+    DEVICE_ARMED,
     ENCODER_COUNTS,
     PUSH,
     RECORDER_PROGRESS,
@@ -80,6 +82,8 @@ class PlantSim(CipNode):
         self._command_in = conv.StepperIn()
         self.counts_pub = self.publisher(ENCODER_COUNTS)
         self.truth_pub = self.publisher(TRUE_STATE)
+        self.device_armed_pub = self.publisher(DEVICE_ARMED)
+        self.device_armed_pub.publish(conv.armed_to_msg(True))
         self.subscribe(STEPPER_COMMAND, self._on_command, raw=True)
         self.subscribe(PUSH, self._on_push, raw=True)
         if self.lockstep:
@@ -99,11 +103,6 @@ class PlantSim(CipNode):
     def _prepare(config: Config) -> tuple[Scenario, SimSession]:
         scenario = get_scenario(config.scenario, config.scenario_file or None)
         return scenario, SimSession(config, scenario)
-
-    @property
-    def samples(self) -> int:
-        """Samples of the run (-1: until stopped)."""
-        return self.session.samples
 
     # Publishing ---------------------------------------------------------------------
     def _ready(self) -> bool:
@@ -261,8 +260,9 @@ class PlantSim(CipNode):
 
     def _pulse_event(self, event: str) -> None:
         self.get_logger().warning(self.session.pulse_event_text(event))
-        if event == 'stopped':
-            self.publish_status()
+        if event != 'stopped':  # the generator disarmed (ramp) or armed again
+            self.device_armed_pub.publish(conv.armed_to_msg(event == 'rearmed'))
+        self.publish_status()
 
     def run_time_ns(self) -> int:
         """Lock-step: the current sample's simulated time; real time: the wall clock."""

@@ -29,13 +29,12 @@ from rclpy.timer import Timer
 
 from cip_ros.core.config import Config
 from cip_ros.core.errors import ConfigError, MessageError
-from cip_ros.core.health import Health
 from cip_ros.core.records import EncoderCounts
 from cip_ros.device.checks import device_limits
 from cip_ros.device.errors import DeviceError
 from cip_ros.device.protocol import Configure
-from cip_ros.device.session import RigSession
-from cip_ros.graph.topics import ENCODER_COUNTS, JOINT_POSITIONS, STEPPER_COMMAND
+from cip_ros.device.session import bridge_status, RigSession
+from cip_ros.graph.topics import DEVICE_ARMED, ENCODER_COUNTS, JOINT_POSITIONS, STEPPER_COMMAND
 from cip_ros.ros import conversions as conv
 from cip_ros.ros.base import CipNode
 from cip_ros.ros.diagnostics import NodeStatus
@@ -68,6 +67,8 @@ class RigBridge(CipNode, LifecycleNode):
         self._counts_out, self._stepper_in, self._positions_in = (
             conv.CountsOut(), conv.StepperIn(), conv.PositionsIn())
         self.counts_pub = self.publisher(ENCODER_COUNTS)
+        self.device_armed_pub = self.publisher(DEVICE_ARMED)
+        self._following = False  # what device/armed said last
         self.subscribe(STEPPER_COMMAND, self._on_command, raw=True)
         self.subscribe(JOINT_POSITIONS, self._on_position, raw=True)
         self.start_diagnostics(self.params.config.diagnostics_period_s)
@@ -116,6 +117,7 @@ class RigBridge(CipNode, LifecycleNode):
             return ERROR
         session.streaming = True
         self.lifecycle = 'active'
+        self._say_following()
         self.after_reset = None
         self.get_logger().info('active: the device is armed; streaming samples and commands')
         self._log_events(session)
@@ -127,6 +129,8 @@ class RigBridge(CipNode, LifecycleNode):
         session = self.session
         assert session is not None
         self.lifecycle = 'inactive'
+        session.streaming = False
+        self._say_following()
         if self.device_error is not None:
             session.disarm_best_effort()
             return ERROR
@@ -171,6 +175,7 @@ class RigBridge(CipNode, LifecycleNode):
             self.session.close()
         self.session = None
         self.lifecycle = 'unconfigured'
+        self._say_following()
 
     def _refused(self, transition: str, reason: str) -> TransitionCallbackReturn:
         self.device_error = f'{transition} refused: {reason}'
@@ -222,7 +227,14 @@ class RigBridge(CipNode, LifecycleNode):
             return
         self._after(session)
 
+    def _say_following(self) -> None:
+        following = self.session is not None and self.session.following
+        if following != self._following:
+            self._following = following
+            self.device_armed_pub.publish(conv.armed_to_msg(following))
+
     def _after(self, session: RigSession) -> None:
+        self._say_following()
         if session.events:
             self._log_events(session)
         if session.failure is not None:
@@ -272,23 +284,8 @@ class RigBridge(CipNode, LifecycleNode):
                 self._after(session)  # a direction fault, or a report of lost steps
 
     def health(self) -> NodeStatus:
-        """ERROR after a device error; WARN when limits acted or commands were refused."""
-        session = self.session
-        values: list[tuple[str, Any]] = [('lifecycle_state', self.lifecycle),
-                                         *(session.values() if session is not None else ())]
-        if self.device_error is not None:
-            return Health.ERROR, self.device_error, values
-        if session is None:
-            return Health.OK, 'unconfigured: no device', values
-        if self.lifecycle != 'active':
-            return (Health.WARN, f'inactive: {self.after_reset}', values) if self.after_reset \
-                else (Health.OK, 'inactive: connected, the device disarmed', values)
-        mode = dict(values).get('device_mode', 'n/a')
-        grown = session.grown()
-        if grown:
-            return Health.WARN, f'active, device {mode}; since the last report: ' \
-                                f'{", ".join(grown)}', values
-        return Health.OK, f'active, device {mode}', values
+        """ERROR after a device error and while the device does not follow the loop."""
+        return bridge_status(self.session, self.lifecycle, self.device_error, self.after_reset)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -4,7 +4,9 @@ It adds the matched disturbance d_m(t) of the ``scenario`` to the command, where
 rig must inject it, and publishes the injected value. The safety rules it applies, the
 last line before the motor (docs/safety.md), are ROS-free: ``CommandGate`` (a command must
 answer an encoder sample it has seen, from a single commander, while the controller is
-armed), ``CartDrive`` (rate, acceleration and rail limits) and, in real time,
+armed, and not after the device stopped the cart on its own, ``device/armed`` false,
+until the controller arms again), ``CartDrive`` (rate, acceleration and rail limits; it
+holds at the device's standstill) and, in real time,
 ``CommandWatchdog`` (no valid command for ``safety.command_timeout_s``: a ramp to a stop
 at the acceleration limit, one stop sample per elapsed period, ending with one standing
 sample for the estimator). In lock-step the plant waits for each command, so nothing
@@ -35,6 +37,7 @@ from cip_ros.graph.topics import (
     APPLIED_ACCELERATION,
     ARMED,
     COMMAND,
+    DEVICE_ARMED,
     DISTURBANCE,
     JOINT_POSITIONS,
     STEPPER_COMMAND,
@@ -99,6 +102,7 @@ class StepperDriverNode(CipNode):
         # the position reference), so remembering the samples costs no deserialisation.
         self.subscribe(JOINT_POSITIONS, self._on_sample, raw=True)
         self.subscribe(ARMED, self._on_armed)
+        self.subscribe(DEVICE_ARMED, self._on_device_armed)
         self.start_diagnostics(config.diagnostics_period_s)
         if self.realtime:
             # A slow timer looks for silence; a sample-rate one paces the ramp, and runs
@@ -161,6 +165,15 @@ class StepperDriverNode(CipNode):
     def _on_armed(self, msg: Bool) -> None:
         if self.gate.armed(conv.msg_to_armed(msg)) and self.fault is None:
             self.get_logger().info('the controller armed again: following commands again')
+
+    def _on_device_armed(self, msg: Bool) -> None:
+        if conv.msg_to_armed(msg) or self.drive.holding:
+            return
+        self.drive.hold()  # the device ramps the cart itself: no ramp of ours to follow it
+        self.gate.refuse('the device stopped following the stepper commands (device/armed '
+                         'false); holding at its standstill until the controller arms again')
+        self.get_logger().error(f'following no command: {self.gate.refusing}')
+        self.publish_status()
 
     def _on_command(self, data: bytes) -> None:
         try:
@@ -251,7 +264,11 @@ class StepperDriverNode(CipNode):
         driver = self.driver
         for _ in range(due):
             out = driver.stop()
-        self._publish(self._outputs(out, 0.0, self.get_clock().now().nanoseconds))
+        msgs = self._outputs(out, 0.0, self.get_clock().now().nanoseconds)
+        if self.drive.holding:  # the standstill for the estimator; no pulses to re-arm
+            self.applied_pub.publish(msgs[0])
+        else:
+            self._publish(msgs)
         # Done once a standing sample (applied 0) is out: the estimator keeps using the
         # newest applied acceleration, which must not stay that of the ramp.
         if driver.velocity_m_s == 0.0 and out.applied_acceleration_m_s2 == 0.0:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 from cip_ros.core.errors import ConfigError
+from cip_ros.core.safety import TELL_S
 from cip_ros.core.stepper import ramp_to_stop
 
 
@@ -17,6 +18,13 @@ class PulseGenerator:
     ``a_max dt`` per sample (:func:`cip_ros.core.stepper.ramp_to_stop`). Silence is counted
     in samples, so a pause of the simulation's own process is not taken for the stepper
     driver's silence.
+
+    A ramp disarms it, as the rig's device disarms on its command timeout: it follows
+    commands again only once the cart stands, ``TELL_S`` after the ramp began (the loop
+    hears of it first), and a command asks for no more than one sample of acceleration
+    from rest (:meth:`refusal`), which re-arms it (:meth:`apply` then returns True). A
+    cart standing still when the commands stop is not ramped and stays armed (the
+    device's idle timeout: nothing to stop).
 
     Parameters
     ----------
@@ -47,12 +55,44 @@ class PulseGenerator:
         """Samples in a row without a command."""
         self.ramp_samples = 0
         """Samples ramped down by the timeout, since the start."""
+        self.armed = True
+        """Whether commands are followed (False from a timeout ramp until a re-arm)."""
+        self.rearms = 0
+        self.disarmed_samples = 0
+        """Samples since the ramp that disarmed it began."""
+        self._tell_samples = math.ceil(TELL_S / dt_s - 1e-9)
+        self._rest_rate_hz = self._ramp_m_s * microsteps_per_m * (1.0 + 1e-9)
 
-    def apply(self, rate_hz: float, total_microsteps: int) -> None:
-        """A command for this sample: its rate, and the microsteps issued in all by its end."""
+    def refusal(self, rate_hz: float) -> str | None:
+        """Why a command of ``rate_hz`` is not followed now (disarmed), or None."""
+        if self.armed:
+            return None
+        if self.rate_hz != 0.0:
+            return (f'the pulse generator is ramping the cart to a stop after its command '
+                    f'timeout ({abs(self.velocity_m_s):.3f} m/s left)')
+        if self.disarmed_samples < self._tell_samples:
+            return (f'the pulse generator stopped the cart {self.disarmed_samples} samples '
+                    f'ago; the loop is told first (device/armed false)')
+        if abs(rate_hz) > self._rest_rate_hz:
+            return (f'the pulse generator stopped the cart on its command timeout and is '
+                    f'armed again only from rest: the command asks for {abs(rate_hz):.0f} '
+                    f'microsteps/s, at most {self._rest_rate_hz:.0f} (one sample of '
+                    f'stepper.max_acceleration_m_s2) re-arm it')
+        return None
+
+    def apply(self, rate_hz: float, total_microsteps: int) -> bool:
+        """Follow a command (:meth:`refusal` None); True when it re-armed the generator.
+
+        ``rate_hz`` holds for this sample; ``total_microsteps`` are issued in all by its end.
+        """
+        rearmed = not self.armed
+        if rearmed:
+            self.armed = True
+            self.rearms += 1
         self.rate_hz = rate_hz
         self.total_microsteps = total_microsteps
         self.silent_samples = 0
+        return rearmed
 
     def idle(self) -> tuple[str, ...]:
         """A sample without a command: hold the rate, or ramp it down after the timeout.
@@ -61,11 +101,14 @@ class PulseGenerator:
         ``'stopped'`` on the sample that reaches standstill (both, for a slow cart).
         """
         self.silent_samples += 1
+        self.disarmed_samples += 1
         events: tuple[str, ...] = ()
         limit = self.timeout_samples
         if limit and self.rate_hz != 0.0 and self.silent_samples >= limit:
             if self.silent_samples == limit:
                 events = ('ramp',)
+                self.armed = False
+                self.disarmed_samples = 0
             speed = ramp_to_stop(abs(self.rate_hz) * self.m_per_microstep, self._ramp_m_s)
             self.rate_hz = math.copysign(speed / self.m_per_microstep, self.rate_hz)
             self.ramp_samples += 1

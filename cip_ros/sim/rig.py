@@ -48,6 +48,7 @@ class SimulatedRig:
         self._max_push = config.safety.max_push_rad_s
         self._end_stop_m = config.safety.end_stop_m
         self._samples_since_command = 0
+        self._offset_microsteps = 0  # the plant's total minus the commands' (re-arms)
         self.end_stop_hits = 0
         self.fault: str | None = None
 
@@ -69,12 +70,20 @@ class SimulatedRig:
 
         The rate must be within the step-rate limit, and the total reachable from the
         last commanded total within the samples since it at that limit (plus one
-        microstep of rounding).
+        microstep of rounding). A pulse generator that its timeout disarmed takes only a
+        command from rest, and its total is then a new reference (as a device's after an
+        ARM).
         """
         if not abs(rate_hz) <= self._max_rate_hz:
             raise MessageError(f'step rate {rate_hz!r} Hz is beyond the limit '
                                f'stepper.max_velocity_m_s x stepper.microsteps_per_m = '
                                f'{self._max_rate_hz / (1.0 + RATE_TOLERANCE):g} Hz')
+        refusal = self.pulses.refusal(rate_hz)
+        if refusal is not None:
+            raise MessageError(refusal)
+        if not self.pulses.armed:
+            return
+        total_microsteps += self._offset_microsteps
         reachable = self._max_steps_per_sample * (self._samples_since_command + 1) + 1.0
         jump = total_microsteps - self.plant.total_microsteps
         if not abs(jump) <= reachable:
@@ -82,11 +91,17 @@ class SimulatedRig:
                                f"cart's {self.plant.total_microsteps}; at most {reachable:.0f} "
                                f'are reachable in {self._samples_since_command + 1} sample(s)')
 
-    def apply(self, rate_hz: float, total_microsteps: int) -> None:
-        """Advance one sample under a command (checked with ``check_command`` first)."""
-        self.pulses.apply(rate_hz, total_microsteps)
+    def apply(self, rate_hz: float, total_microsteps: int) -> bool:
+        """Advance one sample under a command (checked with ``check_command`` first).
+
+        True when the command re-armed the pulse generator.
+        """
+        if not self.pulses.armed:
+            self._offset_microsteps = self.plant.total_microsteps - total_microsteps
+        rearmed = self.pulses.apply(rate_hz, total_microsteps + self._offset_microsteps)
         self._samples_since_command = 0
         self._advance()
+        return rearmed
 
     def coast(self) -> tuple[str, ...]:
         """Advance one sample without a command; the pulse generator's events."""

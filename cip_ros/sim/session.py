@@ -90,6 +90,10 @@ class SimSession:
             message = f'realtime: the loop missed {missed} of {ticks} samples in the last period'
         if self.stalled:
             level, message = Health.ERROR, f'lockstep: loop stalled at sample {rig.plant.sample}'
+        if not rig.pulses.armed:
+            level, message = Health.ERROR, ('the pulse generator stopped the cart on its '
+                                            'command timeout (safety.pulse_timeout_s); it '
+                                            'follows commands again only from rest')
         if rig.end_stop_hits:
             level = Health.ERROR
             message = f'cart reached the end stop ({rig.end_stop_hits} samples)'
@@ -99,6 +103,7 @@ class SimSession:
             ('mode', mode), ('sample', rig.plant.sample), *cycles, *self.ticks.values(),
             ('resent_samples', self.pacer.resent), ('held_for_recorder', self.recorder.holds),
             ('held_samples', self.gate.held), ('pulse_timeout_samples', rig.pulses.ramp_samples),
+            ('pulses_armed', rig.pulses.armed), ('pulse_rearms', rig.pulses.rearms),
             ('stalled', self.stalled), ('end_stop_hits', rig.end_stop_hits),
             ('dropped_pushes', dropped_pushes), ('cart_position_m', rig.state[0]),
             ('pendulum_angle_rad', rig.state[2]), ('dropped_samples', self.cycles.missed)]
@@ -158,13 +163,16 @@ class SimSession:
                                            restart_timer=restart)
 
     def pulse_event_text(self, event: str) -> str:
-        """The log line of a pulse-generator event of a tick (``ramp`` or ``stopped``)."""
+        """The log line of a pulse-generator event (``ramp``, ``stopped``, ``rearmed``)."""
         pulses = self.rig.pulses
         if event == 'ramp':
             return (f'no stepper command for {pulses.silent_samples} samples '
                     f'({pulses.silent_samples * self.dt_ns * 1e-9:.3f} s of simulated time) '
                     f'>= safety.pulse_timeout_s: the pulse generator ramps the cart to a stop '
-                    f'from {abs(pulses.velocity_m_s):.3f} m/s')
+                    f'from {abs(pulses.velocity_m_s):.3f} m/s and follows commands again '
+                    f'only from rest')
+        if event == 'rearmed':
+            return 'pulse generator: armed again by a command from rest'
         return 'pulse generator: cart stopped, no stepper command'
 
     def _sent(self, now_ns: int) -> Tick:
@@ -184,7 +192,7 @@ class SimSession:
                 rejected = err
             else:
                 self.cycles.cycle(newest[0], self.stamp_ns, received)
-                self.rig.apply(newest[1], newest[2])
-                return (), None
+                rearmed = self.rig.apply(newest[1], newest[2])
+                return ('rearmed',) if rearmed else (), None
         self.cycles.cycle(None, self.stamp_ns, 0)
         return self.rig.coast(), rejected

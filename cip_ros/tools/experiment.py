@@ -131,10 +131,10 @@ class _Progress(Node):
 
     def _report(self) -> None:
         plant = self._plant()
-        if plant is None or plant.samples < 0:
+        if plant is None or plant.session.samples < 0:
             return
         done = plant.rig.plant.time_s
-        total = (plant.samples - 1) * plant.rig.plant.dt_s
+        total = (plant.session.samples - 1) * plant.rig.plant.dt_s
         wall = time.monotonic() - self._start
         print(f'  {self._label}: {done:6.1f} / {total:.1f} s simulated, '
               f'{done / wall if wall > 0 else 0.0:.1f}x real time', flush=True)

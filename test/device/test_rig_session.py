@@ -22,7 +22,9 @@ from rig_tools import STEPS_PER_M, ThreadRig
 
 from cip_ros.core.config import Config, EncoderConfig, from_flat, StepperConfig
 from cip_ros.core.errors import MessageError
+from cip_ros.core.health import Health
 from cip_ros.core.records import EncoderCounts, PlantState
+from cip_ros.core.safety import TELL_S
 from cip_ros.core.sensors import Encoders
 from cip_ros.core.stepper import StepperDriver
 from cip_ros.core.zeroing import CountsWindow
@@ -36,7 +38,13 @@ from cip_ros.device.checks import (
 )
 from cip_ros.device.errors import CalibrationError, DeviceError
 from cip_ros.device.protocol import DeviceMode, Fault, Status
-from cip_ros.device.session import arm_problem, RigSession, Sample
+from cip_ros.device.session import (
+    arm_problem,
+    bridge_status,
+    FUTILE_REARMS,
+    RigSession,
+    Sample,
+)
 from cip_ros.device.virtual import Faults, Reported
 
 WAIT_S = 10.0
@@ -246,7 +254,9 @@ class Loop:
             commanding: bool = True) -> None:
         deadline = time.monotonic() + limit_s
         while not until():
-            assert time.monotonic() < deadline, 'the session did not get there in time'
+            assert time.monotonic() < deadline, \
+                f'the session did not get there in time: {self.session.counters}, ' \
+                f'refusals {self.refusals[-1:]}'
             time.sleep(0.0002)
             for sample in self.session.pump():
                 self.samples.append(sample)
@@ -264,7 +274,9 @@ def test_session_streams_unwrapped_counts_and_commands_the_cart(
         rigs: Callable[..., ThreadRig]) -> None:
     # The cart starts at 2880 counts, 2000 below the i32 wrap; device time wraps in 0.5 s.
     rig = rigs(start_us=2**32 - 500_000, cart_count_offset=2**31 - 2880 - 2000)
-    session = _session(rig.path)
+    # The device shares this process with the test: a pause of the test's thread must
+    # not stop the cart here (a timeout of 100 ms, not the default 20 ms).
+    session = _session(rig.path, **{'rig.command_timeout_s': 0.1})
     try:
         identity = session.connect()
         assert identity.firmware_id == 'cip-virtual-rig'
@@ -316,16 +328,77 @@ def test_idle_timeout_rearms_on_the_first_command_only_from_rest_after_motion(
                  DeviceMode.DISARMED, commanding=False)
         assert session.counters['device_timeouts'] == 1
         assert session.state is not None and session.state.faults & Fault.COMMAND_TIMEOUT
-        # The loop asks to go on at speed: no re-arm, the reason says why.
-        loop.run(lambda: len(loop.refusals) > 3)
-        assert all('armed again only from rest' in r for r in loop.refusals)
+        # The loop is told at once (device/armed false; the bridge says ERROR).
+        assert session.stopped is not None and 'ramps the cart to rest' in session.stopped
+        assert not session.following
+        level, message, _ = bridge_status(session, 'active', None, None)
+        assert level is Health.ERROR and session.stopped in message
+        # The loop asks to go on at speed: no re-arm, the reason says why (for TELL_S
+        # after the stop: that the loop is being told).
+        loop.run(lambda: len(loop.refusals) > 3 and 'only from rest' in loop.refusals[-1])
+        told = [r for r in loop.refusals if 'the loop is told first' in r]
+        assert all('armed again only from rest' in r for r in loop.refusals[len(told):])
         assert session.state.mode == DeviceMode.DISARMED
+        assert session.link.clock_ns() - session._stopped_ns >= TELL_S * 1e9
         # From rest it re-arms.
         loop.driver = StepperDriver(StepperConfig(), 0.001)
         loop.accel = lambda s: 0.5
         before = rig.core.steps_total
         loop.run(lambda: rig.core.steps_total > before + 10)
         assert session.counters['rearms'] == 2
+        assert session.stopped is None and session.following
+    finally:
+        session.close()
+
+
+def test_a_command_that_would_arrive_expired_is_not_sent(
+        rigs: Callable[..., ThreadRig]) -> None:
+    rig = rigs()
+    session = _session(rig.path)
+    try:
+        session.connect()
+        session.arm()
+        session.streaming = True
+        samples: list[Sample] = []
+        deadline = time.monotonic() + WAIT_S
+        while session.counters['commands_expired'] < 20:
+            assert time.monotonic() < deadline
+            time.sleep(0.0002)
+            samples += session.pump()
+            if len(samples) > 30:  # 30 ms late: after rig.command_timeout_s = 20 ms
+                assert session.command(samples[-31].stamp_ns, 0.0, 0) is None
+        assert session.counters['commands_sent'] == 0
+        assert session.flag_counts['COMMAND_STALE'] == 0  # the device saw none expire
+        assert 'commands_expired' in session.grown()
+    finally:
+        session.close()
+
+
+def test_a_loop_that_cannot_answer_in_time_stops_rearming_and_waits_for_the_operator(
+        rigs: Callable[..., ThreadRig]) -> None:
+    # STATEs reach the host 30 ms after their latch: every COMMAND arrives expired, and
+    # every ARM (on a 30 ms old STATE, within its 50 ms) is accepted.
+    rig = rigs(faults=Faults(delay_ms=30.0))
+    session = _session(rig.path)
+    try:
+        session.connect()
+        session.arm()
+        session.streaming = True
+        loop = Loop(session, lambda s: 0.0)
+        loop.run(lambda: session.held is not None)
+        assert session.counters['rearms'] == FUTILE_REARMS
+        assert session.counters['commands_applied'] == 0
+        assert session.flag_counts['COMMAND_STALE'] > 0
+        assert f'{FUTILE_REARMS} re-ARMs in a row' in session.held
+        assert any(level >= 40 and text == session.held for level, text in session.events)
+        assert not session.following
+        assert bridge_status(session, 'active', None, None)[0] is Health.ERROR
+        refused = len(loop.refusals)
+        loop.run(lambda: len(loop.refusals) > refused + 20)
+        assert session.counters['rearms'] == FUTILE_REARMS  # no ARM since
+        assert all(session.held in r for r in loop.refusals[refused:])
+        session.arm()  # the operator's
+        assert session.held is None and session.following
     finally:
         session.close()
 

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+import contextlib
 import dataclasses
+import os
 
 from graph_tools import (
     fresh_domain_id,
@@ -19,12 +21,14 @@ import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
+from rig_tools import LOOP_RT_PRIORITY, NO_REAL_TIME
 from sensor_msgs.msg import JointState
 
 from cip_ros.core.config import Config, load_config, PlantEffects
 from cip_ros.core.records import JointPositions, StepperCommand
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import config_dir, Scenario
+from cip_ros.core.scheduling import LOOP_THREADS, real_time_allowed, RealtimeRequest
 from cip_ros.graph.description import GraphArguments
 from cip_ros.nodes.controller import ControllerNode
 from cip_ros.nodes.plant_sim import PlantSim
@@ -157,11 +161,31 @@ def test_estimator_keeps_its_estimate_unless_its_design_changes(
         rclpy.try_shutdown()
 
 
-def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture
+def in_process_realtime() -> Iterator[list[str]]:
+    """The graph's real-time set-up in this process where allowed, undone afterwards.
+
+    Memory is not locked (the test process lives on); the loop threads that joined go back
+    to normal scheduling, so the rest of the suite does not run in a real-time class.
+    """
+    args = ['-p', f'realtime.priority:={LOOP_RT_PRIORITY}', '-p',
+            'realtime.lock_memory:=false'] if real_time_allowed() else []
+    try:
+        yield args
+    finally:
+        for tid in list(LOOP_THREADS.threads):
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            LOOP_THREADS.forget(tid)
+        LOOP_THREADS.set_up(RealtimeRequest())
+
+
+def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch,
+                                 in_process_realtime: list[str]) -> None:
     nodes: list[Node] = []
     held_before = HOUSEKEEPING.held_total
-    probe, graph = _run_graph(monkeypatch, ['-p', 'mode:=realtime', '-p', 'sim.duration_s:=4.0'],
-                              nodes=nodes)
+    probe, graph = _run_graph(monkeypatch, ['-p', 'mode:=realtime', '-p', 'sim.duration_s:=4.0',
+                                            *in_process_realtime], nodes=nodes)
     plant = graph[0]
     assert isinstance(plant, PlantSim)
     stats = plant.cycle_statistics()
@@ -170,6 +194,8 @@ def test_realtime_graph_balances(monkeypatch: pytest.MonkeyPatch) -> None:
     # (the benchmark measures the fractions); the pendulum must stay up.
     assert stats['applied'] + stats['missed'] == stats['cycles'] == 4000
     assert stats['in_time'] + stats['late'] == stats['applied']
+    if stats['applied_fraction'] <= 0.9 and not in_process_realtime:
+        pytest.xfail(f'{stats["applied_fraction"]:.1%} of the cycles applied: {NO_REAL_TIME}')
     assert stats['applied_fraction'] > 0.9
     _, truth, _ = probe.arrays()
     assert len(truth) == 4001

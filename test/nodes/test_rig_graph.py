@@ -49,7 +49,14 @@ from rclpy.context import Context
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter_client import AsyncParameterClient
-from rig_tools import command_line, ProcessRig, start_rigs
+from rig_tools import (
+    command_line,
+    NO_REAL_TIME,
+    ProcessRig,
+    realtime_args,
+    realtime_parameters,
+    start_rigs,
+)
 from std_srvs.srv import Trigger
 
 from cip_ros.analysis import analyze_run, load_run
@@ -58,11 +65,13 @@ from cip_ros.core.environ import set_for
 from cip_ros.core.health import Health, HealthReport
 from cip_ros.core.runner import run_closed_loop
 from cip_ros.core.scenarios import get_scenario
+from cip_ros.core.scheduling import real_time_allowed
 from cip_ros.device.checks import device_limits
 from cip_ros.device.protocol import DeviceMode, Fault, Status
 from cip_ros.device.trace import TraceRow
 from cip_ros.graph.description import describe, GraphArguments, ros_arguments
 from cip_ros.ros import conversions as conv
+from cip_ros.testing.load import StandardLoad
 
 ROOT = Path(__file__).resolve().parents[2]
 PARAMS = str(ROOT / 'config' / 'cip_ros.yaml')
@@ -172,7 +181,8 @@ def _graph(rig: ProcessRig, domain: int, log: Path, *params: str,
     extra = ['-p', f'recorder.bag_path:={record}', '-p', 'recorder.match_timeout_s:=1.0'] \
         if record is not None else []
     return _start('rig_graph', [*flags, '--ros-args', '--params-file', PARAMS, '-p',
-                                f'rig.port:={rig.path}', *COMMON, *extra, *params], domain, log)
+                                f'rig.port:={rig.path}', *COMMON, *realtime_args(), *extra,
+                                *params], domain, log)
 
 
 # The composed graph -------------------------------------------------------------------
@@ -210,6 +220,8 @@ def retried(attempt: Callable[[Path], tuple[list[TraceRow], int, int]], check: C
             return
         except AssertionError as err:
             reason = starved(rows, start_us, end_us)
+            if reason is not None and n == 2 and not realtime_parameters():
+                pytest.xfail(f'{reason}: {NO_REAL_TIME}')
             if reason is None or n == 2:
                 raise
             note_retry(f'{reason} ({" ".join(str(err).split())[:120]})')
@@ -279,6 +291,41 @@ def test_the_composed_rig_graph_balances_and_records(
         assert analysis.end_to_end is not None  # wall-clock stamps: latencies mean something
 
     retried(attempt, check, tmp_path)
+
+
+@pytest.mark.skipif(not real_time_allowed(), reason=NO_REAL_TIME)
+def test_the_rig_graph_balances_beside_the_standard_load(
+        tmp_path: Path, probe_context: tuple[Context, int]) -> None:
+    """A lab's busy PC: with its real-time set-up the graph keeps the device armed.
+
+    Beside the loop, the standard load (cip_ros.testing.load): a busy process per core, a
+    disk writer and memory churn. The pendulum stays up and the device never times out.
+    """
+    context, domain = probe_context
+    with StandardLoad(tmp_path / 'load') as load:
+        rig = start_rigs(tmp_path, {'rig': ['--hold']})['rig']
+        graph = _graph(rig, domain, tmp_path / 'rig_graph.log')
+        probe = Probe(context)
+        try:
+            start = _released(rig)
+            end = rig.wait(lambda r: r.t_us >= start.t_us + BALANCE_S * 1e6,
+                           BALANCE_S + 60.0, 'several seconds of balance', probe.spin)
+            load.check()
+        finally:
+            codes = _stop([graph])
+            rig.read()
+            rig.close()
+            probe.destroy_node()
+    window = [r for r in rig.rows if start.t_us <= r.t_us <= end.t_us]
+    applied = sum(1 for r in window if r.status & Status.COMMAND_APPLIED) / len(window)
+    theta = np.array([r.theta_rad for r in window])
+    print(f'\nbeside the standard load: {applied:.1%} of {len(window)} ticks applied, '
+          f'|theta| max {np.abs(theta).max():.3f} rad, last second '
+          f'{np.abs(theta[-1000:]).max():.4f} rad')
+    assert all(r.mode == DeviceMode.ARMED for r in window)  # no device timeout
+    assert applied > 0.9, f'commands applied at {applied:.1%} of the ticks'
+    assert np.abs(theta).max() < 0.3 and np.abs(theta[-1000:]).max() < 0.03
+    assert codes == [0]
 
 
 def test_the_composed_graph_stops_on_a_wrong_cart_sign(
@@ -366,6 +413,80 @@ def test_killing_the_host_at_speed_leaves_the_stop_to_the_device(
     assert stop.t_us <= _stop_bound_us(last.command_rx_us, moving, TIMEOUT_S)
 
 
+def _spin_for(probe: Probe, status: str, wanted: Callable[[Health], bool],
+              timeout_s: float = 10.0) -> HealthReport:
+    """The newest report of ``status`` once its level is ``wanted``."""
+    spin_until(probe.executor_, lambda: (r := probe.report(status)) is not None and
+               wanted(r.level), timeout_s)
+    report = probe.report(status)
+    assert report is not None and wanted(report.level), (status, report)
+    return report
+
+
+def test_a_host_pause_stops_the_loop_as_a_whole_until_the_operator_arms_it_again(
+        tmp_path: Path, probe_context: tuple[Context, int]) -> None:
+    """The host paused for 50 ms (SIGSTOP) with the device's 20 ms command timeout.
+
+    The device ramps the cart to rest on its own; the bridge says so on ``device/armed``:
+    the controller trips with that reason, the stepper driver holds at the device's
+    standstill instead of integrating a motion that is not happening, and each says ERROR.
+    Nothing drives the cart until the operator arms the controller again (from a safe
+    state: the hand sets the pendulum up), then the first command re-arms the device from
+    rest and the loop balances.
+    """
+    context, domain = probe_context
+    rig = start_rigs(tmp_path, {'rig': ['--hang', '--initial', '0.036,0,0.05,0']})['rig']
+    graph = _graph(rig, domain, tmp_path / 'rig_graph.log', '-p', 'safety.arm_on_start:=false',
+                   '-p', 'rig.command_timeout_s:=0.02')
+    probe = Probe(context)
+    try:
+        assert spin_until(probe.executor_, probe.loop_connected, START_S), 'the loop'
+        rig.signal(signal.SIGUSR1)  # the hand lifts the pendulum to 0.05 rad and holds it
+        rig.wait(lambda r: abs(r.theta_rad - 0.05) < 1e-9, 10.0, 'the lift', probe.spin)
+        assert _arm_when_settled(probe).success
+        start = _released(rig)
+        rig.wait(lambda r: r.t_us > start.t_us + 2e6, 30.0, 'two seconds of balance',
+                 probe.spin)
+        graph.send_signal(signal.SIGSTOP)
+        time.sleep(0.05)
+        graph.send_signal(signal.SIGCONT)
+        stop = rig.wait(lambda r: bool(r.faults & Fault.COMMAND_TIMEOUT) and
+                        r.mode == DeviceMode.DISARMED, 10.0, 'the device stopping the cart',
+                        probe.spin)
+        controller, stepper, bridge = (
+            _spin_for(probe, status, lambda level: level is Health.ERROR)
+            for status in ('controller: balance', 'stepper_driver: pulses', 'rig_bridge: device'))
+        probe.spin(1.0)
+        stopped = [r for r in rig.read() if r.t_us > stop.t_us]
+        rig.signal(signal.SIGUSR1)  # the hand sets the pendulum up again and holds it
+        armed = _arm_when_settled(probe)
+        again = rig.wait(lambda r: bool(r.status & Status.COMMAND_APPLIED), 30.0,
+                         'a command after the new arm', probe.spin)
+        end = rig.wait(lambda r: r.t_us > again.t_us + 3e6, 30.0, 'three seconds of balance',
+                       probe.spin)
+        resumed = _spin_for(probe, 'rig_bridge: device', lambda level: level < Health.ERROR)
+    finally:
+        codes = _stop([graph])
+        rig.read()
+        rig.close()
+        probe.destroy_node()
+    assert 'device stopped following the stepper commands' in controller.message
+    assert 'following no command' in stepper.message and \
+        'device/armed' in stepper.message
+    assert 'does not follow the loop' in bridge.message
+    assert int(bridge.value('device_timeouts')) >= 1
+    # Stopped as a whole: the device was not driven again until the operator armed.
+    assert stopped and not any(r.status & Status.COMMAND_APPLIED or r.mode == DeviceMode.ARMED
+                               for r in stopped)
+    assert armed.success, armed.message
+    window = [r for r in rig.rows if again.t_us <= r.t_us <= end.t_us]
+    assert all(r.mode == DeviceMode.ARMED for r in window)
+    assert max(abs(r.theta_rad) for r in window) < 0.3
+    assert int(resumed.value('rearms')) >= 1
+    assert codes == [0]
+    assert 'lost steps' not in (tmp_path / 'rig_graph.log').read_text()
+
+
 # The launch layout: the bridge and the four loop nodes as processes ---------------------
 
 def _arm_when_settled(probe: Probe) -> Trigger.Response:
@@ -404,6 +525,7 @@ def test_the_processes_catch_the_pendulum_and_the_device_ramps_when_the_commands
     args = GraphArguments(sim=False, params_file=PARAMS,
                           extra={'rig.port': rig.path, 'rig.command_timeout_s': TIMEOUT_S,
                                  'safety.command_timeout_s': TIMEOUT_S,
+                                 **realtime_parameters(),
                                  'safety.arm_on_start': False, 'diagnostics_period_s': 0.25})
     processes = {n.name: _start(n.executable, ros_arguments(n, args), domain,
                                 tmp_path / f'{n.name}.log') for n in describe(args)}

@@ -66,6 +66,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.serialization import deserialize_message, serialize_message
+from rig_tools import realtime_parameters
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
@@ -521,7 +522,8 @@ def _start_graph(tmp: Path, separate: tuple[str, ...], record: Path | None) -> I
     # nodes not in ``separate``, and a process of its own for each of those.
     graph = GraphArguments(mode='realtime', record=record is not None,
                            bag_path=str(record or ''),
-                           extra={'sample_rate_hz': RATE_HZ, 'sim.duration_s': -1.0,
+                           extra={**realtime_parameters(), 'sample_rate_hz': RATE_HZ,
+                                  'sim.duration_s': -1.0,
                                   'recorder.storage': 'mcap'})
     described = {n.name: n for n in describe(graph)}
     rig = [name for name in LOOP_NODES if name not in separate]
@@ -956,6 +958,62 @@ def test_killed_stepper_driver_stops_the_cart_within_the_bound(
     assert 'pulse generator: cart stopped' in s.logs['rig']
     print(f'stepper driver killed at {speed:.2f} m/s: cart stopped {stop * 1e3:.1f} ms '
           f'later (bound {PULSE_STOP_BOUND_S * 1e3:.0f} ms); {_pauses(s)}')
+
+
+PAUSE_S = 0.1
+"""The stepper driver's process is stopped this long: past ``safety.pulse_timeout_s``."""
+
+
+@pytest.fixture(scope='module')
+def pause_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
+    """Stop the stepper driver's process (SIGSTOP) for PAUSE_S while it balances."""
+    return _pause(tmp_path_factory.mktemp('pause'))
+
+
+def _pause(tmp: Path) -> Session:
+    events: dict[str, Any] = {}
+    with running_graph(tmp, ('stepper_driver',)) as (probe, executor, procs, logs):
+        _wait_balanced(probe, executor)
+        stepper = procs['stepper_driver']
+        events['pause_ns'] = time.time_ns()
+        stepper.send_signal(signal.SIGSTOP)
+        time.sleep(PAUSE_S)
+        stepper.send_signal(signal.SIGCONT)
+        for node in ('controller', 'stepper_driver', 'plant_sim'):
+            spin_until(executor, lambda n=node: (r := probe.report(f'/cip/{n}')) is not None
+                       and r.level is Health.ERROR, 5.0)
+            events[node] = probe.report(f'/cip/{node}')
+        events['stopped_ns'] = time.time_ns()
+        spin_for(executor, 1.0)
+        events['arm'] = call(executor, probe.arm_client.call_async(Trigger.Request()))
+    return Session(probe, logs, events, {n: p.returncode for n, p in procs.items()})
+
+
+def test_a_paused_stepper_driver_stops_the_simulated_loop_as_a_whole(
+        pause_session: Session) -> None:
+    """The pulse generator's timeout stops the cart, and every node of the loop knows it.
+
+    The plant's pulse generator counts silence in samples (a pause of its own process is
+    not silence), so the pause is the stepper driver's: the generator ramps the cart to
+    rest and disarms (``device/armed`` false), the controller trips with that reason, the
+    stepper driver holds instead of following on from where its pause left it, and the
+    cart stands until the operator arms again (refused here: the pendulum has fallen).
+    """
+    s = pause_session
+    controller, stepper, plant = (s.events[n] for n in ('controller', 'stepper_driver',
+                                                        'plant_sim'))
+    assert controller is not None and controller.level is Health.ERROR, controller
+    assert 'device stopped following the stepper commands' in controller.value('reason')
+    assert stepper is not None and stepper.level is Health.ERROR, stepper
+    assert 'device/armed' in stepper.message
+    assert plant is not None and plant.level is Health.ERROR, plant
+    assert 'pulse generator stopped the cart' in plant.message
+    assert plant.value('pulses_armed') == 'false'
+    truth = s.probe.truth_array()
+    standing = truth[truth[:, 0] >= s.events['stopped_ns']]
+    assert len(standing) > 100 and np.all(standing[:, 2] == 0.0), 'the cart moved again'
+    assert not s.events['arm'].success
+    assert 'follows commands again only from rest' in s.logs['rig']
 
 
 def _quiet(probe: FaultProbe) -> bool:

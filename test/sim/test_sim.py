@@ -81,6 +81,54 @@ def test_without_a_timeout_the_rate_is_kept_for_ever() -> None:
     assert gen.rate_hz == -4000.0 and gen.total_microsteps == -40000
 
 
+def test_a_timeout_ramp_disarms_the_generator_until_a_command_from_rest() -> None:
+    gen = _generator(0.01)
+    gen.apply(0.2 * STEPS_PER_M, 0)
+    events = [e for _ in range(12) for e in gen.idle()]
+    assert events == ['ramp'] and not gen.armed
+    assert 'ramping the cart to a stop' in (gen.refusal(0.0) or '')
+    while gen.rate_hz != 0.0:
+        gen.idle()
+    assert 'the loop is told first' in (gen.refusal(0.0) or '')
+    while gen.disarmed_samples < 100:  # TELL_S = 0.1 s after the ramp began
+        gen.idle()
+    # One sample of a_max from rest is 20 m/s^2 x 1 ms = 0.02 m/s: 1600 microsteps/s.
+    assert 'armed again only from rest' in (gen.refusal(1601.0) or '')
+    assert gen.refusal(-1600.0) is None
+    assert gen.apply(-1600.0, 7) is True and gen.armed and gen.rearms == 1
+    assert gen.apply(-3200.0, 5) is False and gen.refusal(1e6) is None
+
+
+def test_a_standing_cart_whose_commands_stop_is_not_ramped_and_stays_armed() -> None:
+    gen = _generator(0.01)
+    gen.apply(0.0, 40)
+    assert all(gen.idle() == () for _ in range(100))
+    assert gen.armed and gen.ramp_samples == 0
+
+
+def test_a_rearmed_rig_takes_the_loops_total_as_a_new_reference_without_a_jump() -> None:
+    rig = _rig(**{'mode': 'realtime', 'safety.pulse_timeout_s': 0.005})
+    rate = 0.2 * STEPS_PER_M
+    for k in range(1, 21):
+        rig.check_command(rate, k * 16)
+        rig.apply(rate, k * 16)
+    while rig.pulses.armed or rig.pulses.disarmed_samples < 100:
+        rig.coast()
+    standing = rig.plant.total_microsteps
+    # The loop's own integration went on while the cart stopped: its total is elsewhere.
+    loop_total = 20 * 16 + 10_000
+    with pytest.raises(MessageError, match='armed again only from rest'):
+        rig.check_command(rate, loop_total)
+    rig.check_command(0.0, loop_total)  # from rest: no reach check, a new reference
+    assert rig.apply(0.0, loop_total) is True
+    assert rig.plant.total_microsteps == standing  # the cart did not jump
+    rig.check_command(1600.0, loop_total + 2)
+    rig.apply(1600.0, loop_total + 2)
+    assert rig.plant.total_microsteps == standing + 2
+    with pytest.raises(MessageError, match='microsteps from the cart'):
+        rig.check_command(1600.0, loop_total + 10_000)
+
+
 def test_pulse_generator_rejects_a_bad_setup() -> None:
     with pytest.raises(ConfigError, match='timeout = -1'):
         PulseGenerator(DT, STEPS_PER_M, 20.0, -1.0)

@@ -1,9 +1,11 @@
 /*
  * An STM32F4 USART with interrupt-driven ring buffers (RM0390 25.4): the receive
- * interrupt (RXNE) moves each byte into the receive ring; the transmitter is fed from
- * the transmit ring by the TXE interrupt. Writes that find the transmitter idle go
- * straight to the data register while TXE stays set, so the same driver also runs on
- * QEMU's model, whose transmitter is synchronous (TXE always set, no TXE interrupt).
+ * interrupt (RXNE) moves the bytes that are there into the receive ring; the
+ * transmitter is fed from the transmit ring by the TXE interrupt. Writes that find the
+ * transmitter idle go straight to the data register while TXE stays set, so the same
+ * driver also runs on QEMU's model, whose transmitter is synchronous (TXE always set,
+ * no TXE interrupt); built with USART_TX_SYNC (the QEMU image) it writes the data
+ * register without reading SR.
  */
 #ifndef CIP_STM32F4_USART_H
 #define CIP_STM32F4_USART_H

@@ -1,20 +1,22 @@
 #!/usr/bin/env python3
 """Figures of the firmware on the emulated STM32F405 (firmware/BENCHMARKS.md).
 
-  pit_bench.py [--icount] [--pings N] [--closed-loop S] [--image ELF]
+  pit_bench.py [--icount] [--no-pin] [--pings N] [--closed-loop S] [--image ELF]
 
 Starts run-qemu-rig, then over the device link (cip_ros.device.link.SerialLink):
 - the round trip of PING to its ACK on the host's clock, N times (spaced 3 ms);
 - a closed loop of S seconds: ARM, then every STATE answered at once by a COMMAND
   (a triangle wave of +-1 m/s, as bench/bench.c), while the monitor reports the work
   of each tick (ns of the virtual clock; with --icount, one instruction per ns);
-- the device's clock against the host's over the whole session.
+- the device's clock against the host's over the whole session;
+- QEMU's CPU time over the closed loop (all its threads, in cores: 1.0 is one CPU).
 Run it with the project's venv (it imports cip_ros).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 import statistics
 import subprocess
@@ -29,10 +31,31 @@ from cip_ros.device import protocol as p  # noqa: E402
 from cip_ros.device.link import LinkEvent, SerialLink  # noqa: E402
 
 
+def cpu_s(pid: int) -> dict[int, float]:
+    """CPU time (user + system, s) of each thread of ``pid``."""
+    tick = os.sysconf('SC_CLK_TCK')
+    times = {}
+    for tid in os.listdir(f'/proc/{pid}/task'):
+        try:
+            fields = Path(f'/proc/{pid}/task/{tid}/stat').read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        times[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
+    return times
+
+
+def qemu_pid(parent: int) -> int:
+    """qemu-system-arm, a child of run-qemu-rig (chrt and taskset exec it)."""
+    children = Path(f'/proc/{parent}/task/{parent}/children').read_text().split()
+    return next(int(pid) for pid in children
+                if Path(f'/proc/{pid}/comm').read_text().strip() == 'qemu-system-arm')
+
+
 def main(argv: list[str]) -> int:
     """Run the measurements and print them."""
     ap = argparse.ArgumentParser()
     ap.add_argument('--icount', action='store_true')
+    ap.add_argument('--no-pin', action='store_true', help="run-qemu-rig's --no-pin")
     ap.add_argument('--pings', type=int, default=200)
     ap.add_argument('--closed-loop', type=float, default=20.0)
     ap.add_argument('--image', type=Path, default=FIRMWARE / 'build' / 'qemu' / 'cip_qemu.elf')
@@ -40,7 +63,8 @@ def main(argv: list[str]) -> int:
     folder = Path(tempfile.mkdtemp(prefix='pit-bench-'))
     monitor = folder / 'monitor.txt'
     command = [str(FIRMWARE / 'qemu' / 'run-qemu-rig'), '--image', str(args.image),
-               '--monitor-log', str(monitor)] + (['--icount'] if args.icount else [])
+               '--monitor-log', str(monitor)] + (['--icount'] if args.icount else []) + \
+              (['--no-pin'] if args.no_pin else [])
     qemu = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
     assert qemu.stdout is not None
     path = qemu.stdout.readline().strip()
@@ -86,7 +110,10 @@ def main(argv: list[str]) -> int:
             first = len(states)
             answer[0] = True
             request(p.Arm(0, states[-1][1].t_us))
+            emulator = qemu_pid(qemu.pid)
+            cpu0, wall0 = cpu_s(emulator), time.monotonic()
             time.sleep(args.closed_loop)
+            cpu1, wall1 = cpu_s(emulator), time.monotonic()
             answer[0] = False
             loop = [s for _, s in states[first:] if s.mode == p.DeviceMode.ARMED]
             counters = link.counters()
@@ -118,6 +145,9 @@ def main(argv: list[str]) -> int:
         mean_idle = statistics.mean(r[13] / r[4] for r in idle)
         print(f'DISARMED ticks (STATE only): mean work {mean_idle:.0f}, '
               f'worst {max(r[12] for r in idle)}')
+    threads = sorted((cpu1[t] - cpu0.get(t, 0.0)) / (wall1 - wall0) for t in cpu1)
+    print(f'QEMU CPU over the closed loop: {sum(threads):.2f} cores (threads: '
+          f'{", ".join(f"{v:.2f}" for v in reversed(threads) if v >= 0.005)})')
     print(f'link: {counters.seq_gaps} gaps, {counters.crc_errors} CRC errors, '
           f'{counters.frames_tx} frames sent')
     return 0

@@ -5,7 +5,10 @@
  *
  * - Link: USART1, the one QEMU connects to the first -serial (stm32f405_soc maps its
  *   USARTs in the order USART1, USART2, ... onto serial_hd(0), serial_hd(1), ...),
- *   driven through its registers by the board's interrupt-driven driver.
+ *   driven through its registers by the board's interrupt-driven driver, built with
+ *   USART_TX_SYNC (boards/stm32f4_usart.c). run-qemu-rig puts a mux chardev under it,
+ *   which hands over the next received byte as DR is read: the receive interrupt takes
+ *   a whole frame at once.
  * - Monitor: USART2 (the second -serial): a line of rig figures every 10 ticks, and the
  *   debug command "stall" (see below). It is not part of the protocol.
  * - Time: TIM5 as a free-running 1 MHz counter. QEMU's STM32F2XX timer model counts at
@@ -15,7 +18,7 @@
  *   -icount shift=0 one instruction is one nanosecond, so this counts instructions).
  * - Idle: SysTick (ARMv7-M B3.3, on the 168 MHz core clock of the machine) is loaded
  *   with the time to the next tick and the core waits in WFI; the USART interrupts wake
- *   it for every byte. The timer interrupts of QEMU 7.2's STM32 timer model are not
+ *   it when bytes arrive. The timer interrupts of QEMU 7.2's STM32 timer model are not
  *   usable (the alarm is set relative to the wrong origin), SysTick's are.
  * - Watchdog: QEMU 7.2 maps the IWDG as an unimplemented device (writes ignored, reads
  *   0), so the SysTick interrupt plays it: when the main loop has not called

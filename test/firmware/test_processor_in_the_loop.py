@@ -9,14 +9,19 @@
   device did and the rig's true state; the tests judge from it, on the device's clock.
 - The watchdog: the monitor's debug command ``stall`` hangs the main loop; the chip
   resets and the host sees STATE frames with POWER_ON again.
+- ``rig_check --no-motion`` (the conformance kit of docs/device_protocol.md) passes
+  against it: no check fails, those that enable the outputs or need an operator skip.
 - ``rig_graph`` (unchanged, the parameters of test_rig_graph.py) configures, arms and
   balances for 60 s against the emulated chip.
 
 Needs qemu-system-arm and arm-none-eabi-gcc (skipped without them). Timing: the machine
-is shared; QEMU runs at a real-time priority when allowed (run-qemu-rig), the graph at
-the rig tests' priority (rig_tools). A balance run that failed while the host starved
+is shared; QEMU runs on one CPU at a real-time priority when allowed (run-qemu-rig), the
+graph at a real-time priority below it. A balance run that failed while the host starved
 (fewer than half of the ticks applied a command in some second) is tried once more after
-a watchdog reset, which also puts the simulated rig back at its start.
+a watchdog reset, which also puts the simulated rig back at its start. The balance test
+prints its figures (``-s``): the share of ticks that applied a COMMAND, the longest run of
+ticks without one, the latency of spec 7.6 on the device's clock, late ticks and QEMU's
+CPU time (firmware/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -119,7 +124,8 @@ class Emulator:
 
     def __init__(self, image: Path, folder: Path) -> None:
         self.log = folder / 'monitor.txt'
-        self.stderr = (folder / 'run-qemu-rig.log').open('w')
+        self.stderr_path = folder / 'run-qemu-rig.log'
+        self.stderr = self.stderr_path.open('w')
         self.proc = subprocess.Popen(
             [str(FIRMWARE / 'qemu' / 'run-qemu-rig'), '--image', str(image),
              '--monitor-log', str(self.log)], stdout=subprocess.PIPE, stderr=self.stderr,
@@ -128,9 +134,19 @@ class Emulator:
         self.link = self.proc.stdout.readline().strip()
         self.monitor = self.proc.stdout.readline().strip()
         assert self.link and self.monitor, (folder / 'run-qemu-rig.log').read_text()
+        # qemu-system-arm: a child of run-qemu-rig (chrt and taskset exec it), beside the
+        # link's holder
+        children = Path(f'/proc/{self.proc.pid}/task/{self.proc.pid}/children').read_text()
+        self.qemu_pid = next(int(pid) for pid in children.split() if Path(
+            f'/proc/{pid}/comm').read_text().strip() == 'qemu-system-arm')
         self.position = 0
         self.boots = 0
         self.windows: list[Window] = []
+
+    def cpu_s(self) -> float:
+        """QEMU's CPU time so far (user + system, all threads, s)."""
+        fields = Path(f'/proc/{self.qemu_pid}/stat').read_text().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
     def read(self) -> list[Window]:
         """The monitor lines written since the last call (boots counted)."""
@@ -149,12 +165,19 @@ class Emulator:
         self.windows.extend(new)
         return new
 
-    def wait(self, condition: object, timeout_s: float, what: str) -> Window:
+    def wait(self, condition: object, timeout_s: float, what: str,
+             host: subprocess.Popen[bytes] | None = None) -> Window:
+        """The first new monitor line that meets ``condition``, within ``timeout_s``.
+
+        With ``host``, the wait also ends, failed, when that process exits first.
+        """
         deadline = time.monotonic() + timeout_s
         while True:
             for w in self.read():
                 if condition(w):  # type: ignore[operator]
                     return w
+            assert host is None or host.poll() is None, \
+                f'{what}: the host exited first, code {host.returncode}'
             assert time.monotonic() < deadline, f'{what}: not within {timeout_s} s ' \
                                                 f'(last {self.windows[-1:]})'
             time.sleep(0.02)
@@ -263,13 +286,47 @@ HOST_RT_PRIORITY = 10
 at a normal priority the host would wait for the CPU for tens of milliseconds."""
 
 
+def _host_priority() -> list[str]:
+    return ['chrt', '-f', str(HOST_RT_PRIORITY)] if os.geteuid() == 0 and shutil.which(
+        'chrt') else []
+
+
+def test_rig_check_passes_against_the_emulated_chip(emulator: Emulator) -> None:
+    """The conformance kit without motion: every check that runs passes.
+
+    Skipped: those that enable the outputs (--no-motion) and those that need an operator.
+    """
+    _reset(emulator)  # a fresh chip: at rest, POWER_ON, not configured (5.1, 6.6)
+    done = subprocess.run([*_host_priority(), *command_line('rig_check'), emulator.link,
+                           '--no-motion', '--yes'], capture_output=True, text=True,
+                          timeout=120)
+    report = done.stdout + done.stderr
+    assert done.returncode == 3, report  # 3: none failed, some skipped
+    lines = done.stdout.splitlines()
+    assert not [line for line in lines if line.startswith('FAIL')], report
+    assert lines[-1].startswith(f'rig_check {emulator.link}: ') and ' 0 failed' in lines[-1]
+    assert "'cip-fw-qemu-f405'" in report
+
+
 def _graph(emu: Emulator, domain: int, log: Path) -> subprocess.Popen[bytes]:
     handle = log.open('wb')
-    realtime = ['chrt', '-f', str(HOST_RT_PRIORITY)] if os.geteuid() == 0 and shutil.which(
-        'chrt') else []
-    return subprocess.Popen([*realtime, *command_line('rig_graph'), '--ros-args',
+    return subprocess.Popen([*_host_priority(), *command_line('rig_graph'), '--ros-args',
                              '--params-file', PARAMS, '-p', f'rig.port:={emu.link}', *COMMON],
                             env=ros_env(domain), stdout=handle, stderr=subprocess.STDOUT)
+
+
+def _stop(graph: subprocess.Popen[bytes]) -> int:
+    """End the graph (SIGINT, as a user would) and return its exit code."""
+    if graph.poll() is None:
+        graph.send_signal(signal.SIGINT)
+    return graph.wait(timeout=30)
+
+
+def _logs(emu: Emulator, folder: Path, chars: int = 3000) -> str:
+    """The tails of the graph's and run-qemu-rig's logs, for a failure's message."""
+    emu.stderr.flush()
+    return '\n'.join(f'--- {path.name} (tail)\n{path.read_text(errors="replace")[-chars:]}'
+                     for path in (folder / 'rig_graph.log', emu.stderr_path))
 
 
 def _starved(windows: list[Window]) -> str | None:
@@ -293,14 +350,20 @@ def _starved(windows: list[Window]) -> str | None:
 
 
 def _figures(windows: list[Window]) -> str:
-    """The run in one line: applied share, worst gap, latency, late ticks."""
+    """The run in one line: applied share, worst gap, latency, late ticks, the rig."""
     ticks = sum(w.ticks for w in windows)
     applied = sum(w.applied for w in windows)
     late = sum(w.late for w in windows)
+
+    def most(field: str, part: list[Window]) -> int:
+        return max((getattr(w, field) for w in part), default=0)
     return (f'applied {applied / max(1, ticks):.1%} of {ticks} ticks, worst gap '
-            f'{max((w.gap_max for w in windows), default=0)} ticks, latency mean '
+            f'{most("gap_max", windows)} ticks, latency mean '
             f'{sum(w.latency_sum_us for w in windows) / max(1, applied):.0f} us max '
-            f'{max(w.latency_max_us for w in windows)} us, late ticks {late}')
+            f'{most("latency_max_us", windows)} us, late ticks {late}, |theta| max '
+            f'{most("theta_max_urad", windows) * 1e-6:.4f} rad (last second '
+            f'{most("theta_max_urad", windows[-100:]) * 1e-6:.4f}), |x| max '
+            f'{most("x_max_um", windows) * 1e-6:.3f} m')
 
 
 def test_rig_graph_balances_for_60_s_on_the_emulated_chip(
@@ -313,19 +376,24 @@ def test_rig_graph_balances_for_60_s_on_the_emulated_chip(
             graph = _graph(emulator, private_domain_id(), folder / 'rig_graph.log')
         try:
             start = emulator.wait(lambda w: w.mode == DeviceMode.ARMED and w.applied > 0,
-                                  START_S, 'the first applied COMMAND')
-            end = emulator.wait(lambda w, t0=start.t_us: w.t_us - t0 >= BALANCE_S * 1e6,
-                                BALANCE_S + 60.0, f'{BALANCE_S:g} s of balance')
+                                  START_S, 'the first applied COMMAND', graph)
+            cpu0_s, wall0_s = emulator.cpu_s(), time.monotonic()
+            # to the end, or to the graph's exit (judged below: a starved host tries again)
+            end = emulator.wait(
+                lambda w, t0=start.t_us, g=graph: w.t_us - t0 >= BALANCE_S * 1e6 or
+                g.poll() is not None, BALANCE_S + 60.0, f'{BALANCE_S:g} s of balance')
+            cores = (emulator.cpu_s() - cpu0_s) / (time.monotonic() - wall0_s)
+        except AssertionError as err:
+            _stop(graph)
+            raise AssertionError(f'{err}\n{_logs(emulator, folder)}') from err
         finally:
-            if graph.poll() is None:
-                graph.send_signal(signal.SIGINT)
-            code = graph.wait(timeout=30)
+            code = _stop(graph)
         # by identity: the tick numbers of an earlier boot repeat
         first = next(i for i, w in enumerate(emulator.windows) if w is start)
         last = next(i for i, w in enumerate(emulator.windows) if w is end)
         window = emulator.windows[first + 1:last + 1]
         try:
-            assert code == 0, (folder / 'rig_graph.log').read_text()[-3000:]
+            assert code == 0, _logs(emulator, folder)
             # Never out of ARMED (no timeout, no fault), every tick of the window.
             assert all(w.armed == w.ticks and w.faults == 0 for w in window), \
                 next(w for w in window if w.armed != w.ticks or w.faults)
@@ -336,7 +404,7 @@ def test_rig_graph_balances_for_60_s_on_the_emulated_chip(
             applied = sum(w.applied for w in window) / sum(w.ticks for w in window)
             assert applied > 0.5, f'commands applied at {applied:.1%} of the ticks'
             assert window[-1].rx_lost == 0  # the receive ring never overflowed
-            print(f'\n{_figures(window)}')
+            print(f'\n{_figures(window)}, QEMU {cores:.2f} cores')
             return
         except AssertionError as err:
             reason = _starved(window)

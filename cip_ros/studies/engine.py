@@ -11,18 +11,30 @@ so the three give the same results.
 Each process of the pool runs one item at a time on one core: it starts as a fresh
 interpreter (``spawn``) with :data:`WORKER_ENVIRON` in its environment, so that the
 OpenBLAS libraries bundled with numpy and scipy keep to one thread there.
+
+An Engine left by an exception (a tool's stop, cip_ros.tools.stopping, or an error) does
+not wait for the runs under way: its pool's processes are asked to stop (SIGINT: a graph
+run closes its bag) and killed after ``ABORT_GRACE_S``. Such a process ends at once on
+SIGINT or SIGTERM outside a graph run (whose handlers, cip_ros.ros.spin, take them
+meanwhile), without a traceback, in every phase: it starts with both signals blocked
+until its handlers are in place.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import as_completed, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+import contextlib
 from dataclasses import dataclass, field
 import math
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
+from types import FrameType
 from typing import Any, TypeVar
 
 from cip_ros.core.config import ALL_SPECS, Config, from_flat, to_flat
@@ -58,6 +70,10 @@ be in a process's environment before numpy is imported, which is why the pool st
 processes with ``spawn`` (a forked process would inherit the parent's OpenBLAS threads).
 Dask's nanny sets the same variables for its workers (``distributed.nanny.pre-spawn-environ``).
 """
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+ABORT_GRACE_S = 0.5
+"""How long an aborted pool's processes have to end once asked (s): a graph run stops and
+closes its bag in 0.1-0.3 s; the processes still running then are killed."""
 
 
 @dataclass(frozen=True)
@@ -212,13 +228,16 @@ class Engine:
     def __enter__(self) -> Engine:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, kind: type[BaseException] | None, *exc: object) -> None:
+        self.close(abort=kind is not None)
 
-    def close(self) -> None:
-        """Stop the local pool; disconnect from the cluster."""
+    def close(self, abort: bool = False) -> None:
+        """Stop the local pool (``abort``: now, see the module); disconnect from the cluster."""
         if self._pool is not None:
-            self._pool.shutdown()
+            if abort:
+                _abort(self._pool)
+            else:
+                self._pool.shutdown()
             self._pool = None
         if self._client is not None:
             self._client.close()
@@ -252,14 +271,86 @@ class Engine:
             for index, item in enumerate(items):
                 yield index, function(item)
         else:
-            if self._pool is None:
-                self._pool = ProcessPoolExecutor(
-                    self.workers, mp_context=multiprocessing.get_context('spawn'))
-            with set_for(WORKER_ENVIRON):  # a spawning pool starts its processes in submit()
-                futures: dict[Future[Result], int] = {
-                    self._pool.submit(function, item): i for i, item in enumerate(items)}
-            for future in as_completed(futures):
-                yield futures[future], future.result()
+            futures: dict[Future[Result], int] = {}
+            # A spawning pool starts a process in each of the first submit()s, with this
+            # environment and signal mask; a signal meanwhile comes once they are started.
+            with set_for(WORKER_ENVIRON), _signals_held():
+                if self._pool is None:
+                    # Its first semaphore starts multiprocessing's resource tracker, which
+                    # unblocks SIGINT and SIGTERM in this thread after: blocked below.
+                    self._pool = ProcessPoolExecutor(
+                        self.workers, mp_context=multiprocessing.get_context('spawn'),
+                        initializer=_pool_process_start)
+                with _blocked(STOP_SIGNALS):
+                    for index, item in enumerate(items[:self.workers]):
+                        futures[self._pool.submit(function, item)] = index
+            for index, item in enumerate(items[self.workers:], start=self.workers):
+                futures[self._pool.submit(function, item)] = index
+            try:
+                for future in as_completed(futures):
+                    yield futures[future], future.result()
+            except BrokenProcessPool as err:
+                raise CipError(f'a process of the pool ended before its run: {err}') from err
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM that come in the block are delivered (the first) as it ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: came.append(signum))
+                for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        for signum in came[:1]:
+            signal.raise_signal(signum)
+
+
+@contextlib.contextmanager
+def _blocked(signals: Sequence[int]) -> Iterator[None]:
+    """``signals`` blocked in this thread: a process it starts meanwhile starts so."""
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def _pool_process_start() -> None:
+    """A pool process's first step: SIGINT or SIGTERM end it at once (see the module)."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, _end_pool_process)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+def _end_pool_process(signum: int, frame: FrameType | None) -> None:
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(128 + signum)
+
+
+def _abort(pool: ProcessPoolExecutor) -> None:
+    """End the pool now: no new runs, its processes asked to stop, then killed."""
+    # No public API names a pool's processes before Python 3.14 (terminate_workers).
+    processes = list((getattr(pool, '_processes', None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive() and process.pid is not None:
+            with contextlib.suppress(OSError):
+                os.kill(process.pid, signal.SIGINT)
+    deadline = time.monotonic() + ABORT_GRACE_S
+    for process in processes:
+        process.join(max(0.0, deadline - time.monotonic()))
+    for process in processes:
+        if process.is_alive():
+            process.kill()
+            process.join(0.1)
 
 
 def _dask_client(address: str) -> Any:

@@ -27,7 +27,9 @@ from cip_ros.analysis import (
 from cip_ros.analysis.indices import STATE_TOPICS
 from cip_ros.core.errors import CipError
 from cip_ros.core.paths import check_output_file, check_output_folder
+from cip_ros.tools import stopping
 from cip_ros.tools.arguments import finite
+from cip_ros.tools.stopping import Outputs
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,26 +70,39 @@ def main(argv: list[str] | None = None) -> int:
                 check_output_file(Path(path), option)
         if args.figures:
             check_output_folder(Path(args.figures), '--figures')
+        stopping.leaves('nothing written')
         for bag in args.bags:
             run = load_run(bag)
             runs.append(run)
             analyses.append(analyze_run(run, window=(window[0], window[1]) if window else None,
                                         state=args.state))
         table = markdown_table(analyses, paper=not args.no_paper)
-        if args.markdown:
-            _write(Path(args.markdown), table)
-        if args.csv:
-            to_csv(analyses, args.csv)
-        if args.figures:
-            paths = plot_runs(runs, args.figures,
-                              window=(window[0], window[1]) if window else None)
-            for path in paths:
-                print(f'wrote {path}', file=sys.stderr)
+        for path in write_outputs(args, analyses, runs, table, window):
+            print(f'wrote {path}', file=sys.stderr)
     except CipError as err:
         print(f'analyze: error: {err}', file=sys.stderr)
         return 2
     print(to_json(analyses) if args.json else table, end='' if not args.json else '\n')
     return 0
+
+
+def write_outputs(args: argparse.Namespace, analyses: list[RunAnalysis], runs: list[RunData],
+                  table: str, window: tuple[float, ...] | None) -> list[Path]:
+    """The files of --markdown, --csv and --figures; the figures' paths.
+
+    Put in place together (cip_ros.tools.stopping): a stop or an error leaves the old
+    files as they were.
+    """
+    with Outputs(written='its files written') as outputs:
+        if args.markdown:
+            _write(outputs.file(Path(args.markdown)), table)
+        if args.csv:
+            to_csv(analyses, outputs.file(Path(args.csv)))
+        paths = []
+        if args.figures:
+            paths = plot_runs(runs, outputs.folder(Path(args.figures)),
+                              window=(window[0], window[1]) if window else None)
+    return [outputs.target(path) for path in paths]
 
 
 def _write(path: Path, text: str) -> None:

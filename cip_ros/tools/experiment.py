@@ -19,6 +19,10 @@ not depend on it. Every output line of a run starts with ``[k/n] label``.
 A run is a studies RunSpec: the parameters file as its base, the scenario, the controller
 (and, on the rig-like plant, the parameters of config/rig_like.yaml) as overrides, and
 its label and plant as labels.
+
+SIGINT or SIGTERM (Ctrl-C) ends it within a second, exit code 130 or 143
+(cip_ros.tools.stopping): the runs under way stop and close their bags, the report and its
+files are not written, and one line says what the folder holds.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from typing import Any
 from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
 from rclpy.node import Node
+from rclpy.task import Future
 
 from cip_ros.analysis import analyze_run, load_run, plot_runs, RunAnalysis, RunData, to_csv
 from cip_ros.analysis.tables import format_number
@@ -60,15 +65,18 @@ from cip_ros.studies.engine import (
     check_spec,
     Engine,
     INITIAL_NAMES,
+    Progress,
     RunSpec,
     split_index,
 )
+from cip_ros.tools import stopping
 from cip_ros.tools.arguments import (
     duration,
     MAX_GRAPH_DURATION_S,
     period,
     workers,
 )
+from cip_ros.tools.stopping import Outputs
 
 RIG_LIKE_FILE = config_dir() / 'rig_like.yaml'
 """The plant effects calibrate fitted to the paper's tables (docs/rig_like.md)."""
@@ -184,7 +192,8 @@ def run_job(job: RunJob) -> RunResult:
     return RunResult(wall, analysis, ideal)
 
 
-def run_jobs(jobs: Sequence[RunJob], workers: int) -> list[RunResult]:
+def run_jobs(jobs: Sequence[RunJob], workers: int,
+             progress: Progress | None = None) -> list[RunResult]:
     """The runs, ``workers`` at a time on the studies Engine, in their order.
 
     In parallel every run has a ROS domain of its own (:func:`reserved_domains`); a
@@ -196,8 +205,10 @@ def run_jobs(jobs: Sequence[RunJob], workers: int) -> list[RunResult]:
             domains = stack.enter_context(reserved_domains(len(jobs), _domain_id()))
             jobs = [dataclasses.replace(job, domain_id=domain)
                     for job, domain in zip(jobs, domains, strict=True)]
-        engine = stack.enter_context(Engine(workers))  # closed (its runs over) first
-        return engine.run(run_job, jobs)
+        # Closed first: its runs over, or, left by a stop or an error, ended (their bags
+        # closed as far as they got).
+        engine = stack.enter_context(Engine(workers))
+        return engine.run(run_job, jobs, progress)
 
 
 def _domain_id() -> int:
@@ -287,11 +298,19 @@ def run_graph(job: RunJob) -> float:
         return node if isinstance(node, PlantSim) else None
 
     factories = compose(graph, [lambda: _Progress(plant, job.tag, job.progress_s)], created)
+    finished: list[Future[bool]] = []
+
+    def until(nodes: Sequence[Node]) -> Future[bool]:
+        finished.append(plant_finished(nodes))
+        return finished[0]
     start = time.monotonic()
     code = spin_nodes(factories, ['experiment', '--ros-args', '--params-file',
-                                  str(job.params_file)], until=plant_finished)
+                                  str(job.params_file)], until=until)
     if code != 0:
         raise CipError(f'run {run_label(spec)} failed (exit code {code})')
+    if not (finished and finished[0].done()):
+        stopping.run_stopped()  # a signal stopped it (its bag closed): the tool stops
+        raise CipError(f'run {run_label(spec)} ended before its plant finished')
     return time.monotonic() - start
 
 
@@ -387,11 +406,11 @@ def _loop_health(analyses: dict[str, RunAnalysis], walls: dict[str, float]) -> l
     return lines
 
 
-def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[RunSpec, ...]],
-                 analyses: dict[str, RunAnalysis], runs: dict[str, RunData],
-                 ideal: dict[str, dict[str, float]], walls: dict[str, float], mode: str,
-                 params_file: Path) -> Path:
-    """report.md with the tables beside the paper's and links to the figures."""
+def report_text(experiments: Sequence[str], specs: dict[str, tuple[RunSpec, ...]],
+                analyses: dict[str, RunAnalysis], runs: dict[str, RunData],
+                ideal: dict[str, dict[str, float]], walls: dict[str, float], mode: str,
+                params_file: Path) -> str:
+    """report.md: the tables beside the paper's and links to the figures."""
     lines = ['# cip_ros experiment report', '',
              f'Generated {time.strftime("%Y-%m-%d %H:%M:%S")} by `experiment '
              f'{" ".join(experiments)} --mode {mode}` with `{params_file}`.', '',
@@ -435,9 +454,7 @@ def write_report(out: Path, experiments: Sequence[str], specs: dict[str, tuple[R
               'trades tracking against control effort.', '',
               '## Bags', '']
     lines += [f'- `{a.path}`' for a in analyses.values()]
-    report = out / 'report.md'
-    report.write_text('\n'.join(lines) + '\n')
-    return report
+    return '\n'.join(lines) + '\n'
 
 
 REPORT_FILES = ('report.md', 'results.json', 'bags')
@@ -463,10 +480,52 @@ def prepare_out(out: Path) -> None:
             if any(out.iterdir()) and not any((out / f).exists() for f in REPORT_FILES):
                 raise ConfigError(f'--out {out} holds files but no experiment report '
                                   f'({", ".join(REPORT_FILES)}); name a new folder')
-            shutil.rmtree(out)
+            _remove_report(out)
         (out / 'bags').mkdir(parents=True)
     except OSError as err:
         raise ConfigError(f'cannot make --out {out}: {err.strerror or err}') from err
+
+
+def _remove_report(out: Path) -> None:
+    """Remove the old report ``out``, renamed out of the way first.
+
+    A stop while it goes then never leaves a report that lacks part of its files.
+    """
+    old = out.with_name(f'.{out.name}.old-{os.getpid()}')
+    try:
+        os.replace(out, old)
+    except OSError:  # a mount point, say: removed where it is
+        old = out
+    stopping.leaves(f'nothing written; the old report {out} removed, what is left of it in '
+                    f'{old}')
+    shutil.rmtree(old)
+    stopping.leaves(f'nothing written; the old report {out} removed')
+
+
+def write_results(out: Path, names: Sequence[str], specs: dict[str, tuple[RunSpec, ...]],
+                  results: Mapping[str, RunResult], mode: str, params_file: Path) -> Path:
+    """The figures, results.csv, results.json and report.md of the runs; report.md's path.
+
+    Put in place together once all are written (cip_ros.tools.stopping): a stop or an
+    error before leaves ``out`` with its bags alone.
+    """
+    analyses = {name: r.analysis for name, r in results.items()}
+    ideal = {name: r.ideal for name, r in results.items()}
+    walls = {name: r.wall_s for name, r in results.items()}
+    runs = {name: load_run(out / 'bags' / name) for name in results}
+    stopping.leaves(f'no report; {out / "bags"}: the bags of the {len(results)} runs')
+    with Outputs(written=f'{out / "report.md"} written') as outputs:
+        figures = outputs.folder(out / 'figures')
+        for name in names:
+            plot_runs([runs[label] for label, _ in _with_rig_like(specs[name], runs)],
+                      figures / name)
+        to_csv(list(analyses.values()), outputs.file(out / 'results.csv'))
+        outputs.file(out / 'results.json').write_text(json.dumps(
+            {label: {'graph': a.as_dict(), 'ideal': ideal[label]}
+             for label, a in analyses.items()}, indent=2, default=str))
+        text = report_text(names, specs, analyses, runs, ideal, walls, mode, params_file)
+        outputs.file(out / 'report.md').write_text(text)
+    return out / 'report.md'
 
 
 def check_params(params_file: Path, rig_like: bool) -> None:
@@ -528,8 +587,15 @@ def run_experiments(specs: Mapping[str, Sequence[RunSpec]], args: argparse.Names
     count = min(args.workers or default_workers(), len(jobs))
     if count > 1:
         print(f'{len(jobs)} runs, {count} at a time', flush=True)
+    done = 0
+
+    def counted(runs: int, total: int) -> None:
+        nonlocal done
+        done = runs
+    stopping.leaves(lambda: f'no report; {out / "bags"}: the bags of {done} of {len(jobs)} '
+                            f'runs finished, and of any the stop cut short')
     return {run_label(spec): result
-            for spec, result in zip(unique, run_jobs(jobs, count), strict=True)}
+            for spec, result in zip(unique, run_jobs(jobs, count, counted), strict=True)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -548,21 +614,11 @@ def main(argv: list[str] | None = None) -> int:
         check_params(params_file, args.rig_like)
         base = load_config(params_file)
         specs = {n: experiment_specs(n, base, args.duration) for n in names}
+        stopping.leaves(f'nothing written ({out} as it was)')
         prepare_out(out)
+        stopping.leaves(f'no report; {out / "bags"} empty')
         results = run_experiments(specs, args, params_file, out)
-        analyses = {name: r.analysis for name, r in results.items()}
-        ideal = {name: r.ideal for name, r in results.items()}
-        walls = {name: r.wall_s for name, r in results.items()}
-        runs = {name: load_run(out / 'bags' / name) for name in results}
-        for name in names:
-            plot_runs([runs[label] for label, _ in _with_rig_like(specs[name], runs)],
-                      out / 'figures' / name)
-        to_csv(list(analyses.values()), out / 'results.csv')
-        (out / 'results.json').write_text(json.dumps(
-            {label: {'graph': a.as_dict(), 'ideal': ideal[label]}
-             for label, a in analyses.items()}, indent=2, default=str))
-        report = write_report(out, names, specs, analyses, runs, ideal, walls, args.mode,
-                              params_file)
+        report = write_results(out, names, specs, results, args.mode, params_file)
     except CipError as err:
         print(f'experiment: error: {err}', file=sys.stderr)
         return 2

@@ -3,7 +3,9 @@
 setup.py makes one console script per entry (``ros2 run cip_ros <name>``), pointing at this
 module, which holds no import but the standard library's: until the program's own module
 is imported (rclpy, numpy, scipy: a second or more), Ctrl-C ends the process at once,
-without a traceback. The program then handles its signals itself.
+without a traceback. The program then handles its signals itself: a node's, for which a
+stop is the normal end, in cip_ros.ros.spin (exit code 0); a tool's (TOOLS), whose work a
+stop cuts short, in cip_ros.tools.stopping (one line, exit code 128 + the signal's number).
 """
 
 from __future__ import annotations
@@ -35,6 +37,11 @@ PROGRAMS = {
     'rig_graph': 'cip_ros.nodes.rig_graph:main',
 }
 """Executable name -> ``module:function``; the function takes ``sys.argv`` itself."""
+
+TOOLS = frozenset(('simulate', 'experiment', 'analyze', 'sweep', 'calibrate', 'repair',
+                   'reference', 'virtual_rig', 'rig_check'))
+"""The command-line tools: their ``main`` runs under cip_ros.tools.stopping.stoppable
+(virtual_rig, a device that runs until stopped, then takes its signals itself)."""
 
 
 DEPENDENCIES = {
@@ -70,6 +77,9 @@ def program(name: str) -> Callable[[], Any]:
                   f'installed: rosdep install --from-paths src (key {key}), or pip install '
                   f'{distribution}', file=sys.stderr)
             return 1
+        if name in TOOLS:  # its handlers replace SIG_DFL: no gap for a KeyboardInterrupt
+            from cip_ros.tools.stopping import stoppable
+            return stoppable(name, main)
         signal.signal(signal.SIGINT, previous)
         return main()
     run.__name__ = name

@@ -9,10 +9,13 @@ topic, or the reason it could not, in one line (exit 2).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 
 from cip_ros.bags.errors import BagError
-from cip_ros.bags.repair import repair_bag
+from cip_ros.bags.repair import default_destination, repair_bag
+from cip_ros.tools import stopping
+from cip_ros.tools.stopping import removed_if_stopped
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,8 +26,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('src', help='bag folder (or .mcap/.db3 file) left by the recorder')
     parser.add_argument('dst', nargs='?', help='new bag folder (default: SRC_repaired)')
     args = parser.parse_args(argv)
+    dst = Path(args.dst) if args.dst else default_destination(Path(args.src))
+    stopping.leaves(f'no repaired bag ({dst} not made)')
     try:
-        report = repair_bag(args.src, args.dst)
+        # Stopped, its writer still closes the bag, which would look complete: removed.
+        with removed_if_stopped(dst):
+            report = repair_bag(args.src, dst)
     except BagError as err:
         print(f'repair: error: {err}', file=sys.stderr)
         return 2

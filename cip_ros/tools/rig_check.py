@@ -33,6 +33,7 @@ from cip_ros.core.errors import CipError
 from cip_ros.core.scenarios import config_dir
 from cip_ros.device.checks import firmware_text
 from cip_ros.device.conformance import Plan, report_lines, run_checks, summary
+from cip_ros.tools import stopping
 
 EXIT_INCOMPLETE = 3
 """No check failed, but some were skipped: the device is not checked in full."""
@@ -111,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         print('rig_check: not confirmed: the checks that move the cart are skipped',
               file=sys.stderr)
     plan = Plan(config, travel_m, args.interactive, args.wait_s)
+    stopping.leaves(f'no report; the device on {args.port} disarmed, the port closed')
     results, identity = run_checks(args.port, plan, console)
     counts = summary(results)
     if args.json:

@@ -21,6 +21,7 @@ from cip_ros.core.errors import CipError
 from cip_ros.core.paper import paper_row
 from cip_ros.core.runner import run_closed_loop, SENSOR_MODES, with_controller
 from cip_ros.core.scenarios import config_dir, load_scenarios
+from cip_ros.tools import stopping
 from cip_ros.tools.arguments import duration, MAX_OFFLINE_DURATION_S, parameter
 
 
@@ -48,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run and print; exit 2 on a configuration error."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format='%(levelname)s %(name)s: %(message)s')
+    stopping.leaves('no results printed')
     try:
         base = load_config(args.config or config_dir() / 'cip_ros.yaml')
         scenarios = load_scenarios(args.scenarios)

@@ -15,7 +15,8 @@ that balance over the first sampled parameter). Locally it uses every core; with
 installed. Every run's parameters are checked before the first run starts: one invalid
 value (``--grid alpha=1.5``) stops the sweep with its reason. Exit codes: 0 done (runs that
 fell included), 1 some runs failed (the first one's reason is printed, every one's is in
-the table's error column), 2 bad arguments, configuration or output folder.
+the table's error column), 2 bad arguments, configuration or output folder, 130 or 143
+stopped by SIGINT or SIGTERM (within a second; nothing written, the folder as it was).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from cip_ros.core.scenarios import config_dir, load_scenarios
 from cip_ros.studies.engine import check_spec, Engine, ProgressLine, Row, rows_table, RunSpec
 from cip_ros.studies.figures import sweep_figures
 from cip_ros.studies.grid import expand, parse_axis, parse_sampled
+from cip_ros.tools import stopping
 from cip_ros.tools.arguments import (
     duration,
     MAX_OFFLINE_DURATION_S,
@@ -47,6 +49,7 @@ from cip_ros.tools.arguments import (
     whole,
     workers,
 )
+from cip_ros.tools.stopping import folders_made, Outputs
 
 MAX_RUNS = 1_000_000
 """Most runs one sweep takes (a typo in a count should not start years of work)."""
@@ -168,35 +171,62 @@ def write_table(rows: Sequence[Row], path: Path) -> None:
             writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
 
 
+def run_specs(specs: Sequence[RunSpec], args: argparse.Namespace,
+              out: Path) -> tuple[list[Row], float]:
+    """The rows of the runs, and their wall time (s); a stop says how many were done."""
+    progress = ProgressLine('sweep', args.progress)
+    done = 0
+
+    def counted(runs: int, total: int) -> None:
+        nonlocal done
+        done = runs
+        progress(runs, total)
+    stopping.leaves(lambda: f'{done} of {len(specs)} runs done, no results written '
+                            f'({out} left as it was)')
+    start = time.perf_counter()
+    with Engine(args.workers, args.scheduler) as engine:
+        where = args.scheduler or f'{engine.workers} local process(es)'
+        print(f'sweep: {len(specs)} runs on {where}', file=sys.stderr)
+        rows = engine.map(specs, counted)
+    return rows, time.perf_counter() - start
+
+
+def write_results(rows: Sequence[Row], axes: Any, sampled: Any, out: Path,
+                  args: argparse.Namespace, summary: dict[str, Any]) -> list[Path]:
+    """sweep.csv, the figures and sweep.json (``summary`` and the figures) in ``out``.
+
+    Written under temporary names and put in place together (cip_ros.tools.stopping): a
+    stop or an error leaves ``out`` as it was. Returns the figures' paths.
+    """
+    try:
+        with Outputs(written=f'{out / "sweep.csv"} written') as outputs:
+            write_table(rows, outputs.file(out / 'sweep.csv'))
+            figures = [] if args.no_figures else \
+                sweep_figures(rows, axes, sampled, outputs.folder(out))
+            outputs.file(out / 'sweep.json').write_text(json.dumps(
+                {**summary, 'figures': [p.name for p in figures]}, indent=2))
+    except OSError as err:
+        raise CipError(f'cannot write the results in {out}: {err.strerror or err}') from err
+    return [out / p.name for p in figures]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the sweep; exit 2 on a bad argument or configuration."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format='%(levelname)s %(name)s: %(message)s')
+    out = Path(args.out)
     try:
-        out = Path(args.out)
         specs, axes, sampled = build_specs(args)
-        make_output_folder(out, '--out')
-        start = time.perf_counter()
-        with Engine(args.workers, args.scheduler) as engine:
-            where = args.scheduler or f'{engine.workers} local process(es)'
-            print(f'sweep: {len(specs)} runs on {where}', file=sys.stderr)
-            rows = engine.map(specs, ProgressLine('sweep', args.progress))
-        wall = time.perf_counter() - start
+        with folders_made(out):  # a folder made for results never written goes again
+            make_output_folder(out, '--out')
+            rows, wall = run_specs(specs, args, out)
+            failed = [(k, r) for k, r in enumerate(rows, start=1) if r['error']]
+            fell = sum(1 for r in rows if not r['error'] and r['balanced'] == 0.0)
+            figures = write_results(rows, axes, sampled, out, args, {
+                'command': ['sweep', *(argv if argv is not None else sys.argv[1:])],
+                'runs': len(rows), 'failed': len(failed), 'fell': fell, 'wall_time_s': wall})
     except CipError as err:
         print(f'sweep: error: {err}', file=sys.stderr)
-        return 2
-    failed = [(k, r) for k, r in enumerate(rows, start=1) if r['error']]
-    fell = sum(1 for r in rows if not r['error'] and r['balanced'] == 0.0)
-    try:
-        write_table(rows, out / 'sweep.csv')
-        figures = [] if args.no_figures else sweep_figures(rows, axes, sampled, out)
-        (out / 'sweep.json').write_text(json.dumps({
-            'command': ['sweep', *(argv if argv is not None else sys.argv[1:])],
-            'runs': len(rows), 'failed': len(failed), 'fell': fell, 'wall_time_s': wall,
-            'figures': [p.name for p in figures]}, indent=2))
-    except OSError as err:
-        print(f'sweep: error: cannot write the results in {out}: {err.strerror or err}',
-              file=sys.stderr)
         return 2
     print(f'sweep: {len(rows)} runs in {wall:.1f} s ({fell} fell, {len(failed)} failed): '
           f'{out / "sweep.csv"}' + ''.join(f', {p.name}' for p in figures))

@@ -5,6 +5,9 @@
   (whose executor queue never empties), in real time, and while a lock-step plant waits
   for a recorder that is stopped; a recording comes out complete.
 - A second signal ends the process at once, and ``repair`` completes its bag.
+- Each command-line tool, stopped at work, ends within ``stopping.STOP_LIMIT_S`` in one
+  line, with exit code 128 + the signal (virtual_rig: 0), its pool's processes gone, and
+  its outputs complete or as they were (cip_ros.tools.stopping).
 - A recorder that cannot write (a full disk, for both storages) or that stops answering
   never holds up a lock-step loop: the run ends normally, the bag says where and why it
   ends, and the failure is logged under the recorder.
@@ -14,7 +17,9 @@ The processes are real executables; each run has its own ROS_DOMAIN_ID.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+import contextlib
+from dataclasses import dataclass
 import os
 from pathlib import Path
 import resource
@@ -25,12 +30,17 @@ import threading
 import time
 
 from graph_tools import private_domain_id, ros_env
+import numpy as np
 import pytest
+import serial
 import yaml
 
 from cip_ros.analysis import load_run
 from cip_ros.bags.repair import repair_bag
+from cip_ros.core.scenarios import config_dir
 from cip_ros.ros.spin import STOP_LIMIT_S
+from cip_ros.testing.synthetic import LoopSignals, write_loop_bag
+from cip_ros.tools import stopping
 
 BIN = Path(sys.executable).parent
 START_S = 90.0
@@ -43,13 +53,14 @@ class Running:
     """An executable started with its output collected by a thread, line by line."""
 
     def __init__(self, args: Sequence[str], domain: int, *,
-                 limits: dict[int, int] | None = None) -> None:
+                 limits: dict[int, int] | None = None, session: bool = False) -> None:
         def preexec() -> None:
             for which, value in (limits or {}).items():
                 resource.setrlimit(which, (value, value))
         self.proc = subprocess.Popen([str(BIN / args[0]), *args[1:]], env=ros_env(domain),
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, preexec_fn=preexec if limits else None)
+                                     text=True, preexec_fn=preexec if limits else None,
+                                     start_new_session=session)
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -73,10 +84,13 @@ class Running:
             time.sleep(0.01)
         raise AssertionError(f'no {text!r} in time:\n{self.output[-3000:]}')
 
-    def stop_time(self, signum: int, timeout: float = 30.0) -> float:
-        """Send ``signum``; how long the process took to end (s)."""
+    def stop_time(self, signum: int, timeout: float = 30.0, group: bool = False) -> float:
+        """Send ``signum`` (``group``: to its process group, as Ctrl-C); the time to end (s)."""
         start = time.monotonic()
-        self.proc.send_signal(signum)
+        if group:
+            os.killpg(self.proc.pid, signum)
+        else:
+            self.proc.send_signal(signum)
         return self.ended_within(start, timeout)
 
     def ended_within(self, start: float, timeout: float = 30.0) -> float:
@@ -269,3 +283,267 @@ def test_a_full_disk_in_lockstep_ends_the_recording_not_the_run(
     kept = load_run(bag).series('encoder/counts').count
     assert 100 < kept < 6001, kept
     assert os.path.getsize(next(bag.glob('bag_0.*'))) <= 2_000_000
+
+
+# The command-line tools (cip_ros.tools.stopping), each stopped while at work.
+
+TOOL_STOP_S = stopping.STOP_LIMIT_S + STOP_MARGIN_S
+
+
+@dataclass
+class ToolRun:
+    """A tool at work: its command line, how to know it works, what it must leave."""
+
+    args: list[str]
+    started: Callable[[Running], None]
+    """Returns once the tool is at work (a line, an input taken, a file open)."""
+    leaves: Callable[[], None]
+    """Asserts the state of its outputs once it is stopped."""
+    group: bool = False
+    """The signal goes to its process group (its pool's processes too), as Ctrl-C's."""
+
+
+def _descendants(pid: int) -> set[int]:
+    """The processes below ``pid`` (read from /proc)."""
+    parents: dict[int, int] = {}
+    for stat in Path('/proc').glob('[0-9]*/stat'):
+        try:
+            parents[int(stat.parent.name)] = int(stat.read_text().rsplit(')', 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+    found, todo = set(), [pid]
+    while todo:
+        above = todo.pop()
+        below = [child for child, parent in parents.items() if parent == above]
+        found.update(below)
+        todo += below
+    return found
+
+
+def _gone(pids: set[int], within_s: float = 2.0) -> bool:
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        if not any(Path(f'/proc/{pid}').exists() and 'Z' not in _state(pid) for pid in pids):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[0]
+    except OSError:
+        return 'Z'
+
+
+def _line(text: str, then_s: float = 0.0) -> Callable[[Running], None]:
+    def started(run: Running) -> None:
+        run.wait_for(text)
+        time.sleep(then_s)
+    return started
+
+
+def _feed(fifo: Path, text: str, then_s: float) -> Callable[[Running], None]:
+    """The tool reads its input from ``fifo``: it is past its imports once it opens it."""
+    os.mkfifo(fifo)
+
+    def started(run: Running) -> None:
+        fifo.write_text(text)  # blocks until the tool opens the FIFO
+        time.sleep(then_s)
+    return started
+
+
+def _until(condition: Callable[[int], bool]) -> Callable[[Running], None]:
+    def started(run: Running) -> None:
+        deadline = time.monotonic() + START_S
+        while not condition(run.proc.pid):
+            assert run.proc.poll() is None and time.monotonic() < deadline, run.output[-3000:]
+            time.sleep(0.005)
+    return started
+
+
+def _reading(path: Path) -> Callable[[int], bool]:
+    """The process has ``path`` open."""
+    def condition(pid: int) -> bool:
+        with contextlib.suppress(OSError):
+            return any(os.readlink(fd) == str(path) for fd in Path(f'/proc/{pid}/fd').iterdir())
+        return False
+    return condition
+
+
+def _nothing_in(folder: Path, *names: str) -> Callable[[], None]:
+    def leaves() -> None:
+        assert not [n for n in names if (folder / n).exists()], list(folder.iterdir())
+        assert not list(folder.rglob('.*partial*')), list(folder.rglob('*'))
+    return leaves
+
+
+def _sweep(tmp: Path, bag: Path) -> ToolRun:
+    return ToolRun(['sweep', '--grid', 'alpha=0.3:0.9:8', '--duration', '200', '--workers', '2',
+                    '--progress', '0.2', '--out', str(tmp / 'new' / 'sweep')],
+                   _line(' runs, '), _nothing_in(tmp, 'new'))
+
+
+def _bags_complete(out: Path) -> Callable[[], None]:
+    def leaves() -> None:
+        assert not (out / 'report.md').exists() and not list(out.rglob('.*partial*'))
+        bags = list((out / 'bags').iterdir())
+        assert bags and all((b / 'metadata.yaml').is_file() for b in bags), bags
+        # Each reads as a bag; the one whose progress was seen has the samples so far.
+        assert max(load_run(b).series('ground_truth/state').count for b in bags) > 10
+    return leaves
+
+
+ARMED = 'armed on the first state estimate'
+
+
+def _experiment_pool(tmp: Path, bag: Path) -> ToolRun:
+    return ToolRun(['experiment', 'table2', '--duration', '20', '--workers', '2',
+                    '--out', str(tmp / 'report')],
+                   _line(ARMED, 0.3), _bags_complete(tmp / 'report'), group=True)
+
+
+def _experiment(tmp: Path, bag: Path) -> ToolRun:
+    return ToolRun(['experiment', 'table2', '--duration', '20', '--workers', '1',
+                    '--out', str(tmp / 'report')],
+                   _line(ARMED, 0.3), _bags_complete(tmp / 'report'))
+
+
+def _calibrate(tmp: Path, bag: Path) -> ToolRun:
+    return ToolRun(['calibrate', '--samples', '8', '--iterations', '2', '--duration', '20',
+                    '--no-held-out', '--workers', '1', '--progress', '0.2',
+                    '--out', str(tmp / 'out'), '--config-dir', str(tmp / 'cfg')],
+                   _line(' runs, '), _nothing_in(tmp, 'out', 'cfg'))
+
+
+def _simulate(tmp: Path, bag: Path) -> ToolRun:
+    scenarios = (config_dir() / 'scenarios.yaml').read_text()
+    return ToolRun(['simulate', '--duration', '600', '--scenarios', str(tmp / 'fifo')],
+                   _feed(tmp / 'fifo', scenarios, 0.3), lambda: None)
+
+
+def _analyze(tmp: Path, bag: Path) -> ToolRun:
+    return ToolRun(['analyze', *[str(bag)] * 4, '--csv', str(tmp / 'runs.csv'), '--markdown',
+                    str(tmp / 'runs.md'), '--figures', str(tmp / 'figures')],
+                   _until(_reading(next(bag.glob('*.mcap')))),
+                   _nothing_in(tmp, 'runs.csv', 'runs.md', 'figures'))
+
+
+def _repair(tmp: Path, bag: Path) -> ToolRun:
+    return ToolRun(['repair', str(bag), str(tmp / 'repaired')],
+                   _until(lambda pid: (tmp / 'repaired').exists()), _nothing_in(tmp, 'repaired'))
+
+
+def _reference(tmp: Path, bag: Path) -> ToolRun:
+    """The second page's temporary file is a FIFO nobody reads: stopped while it writes."""
+    (tmp / 'docs').mkdir()
+
+    def started(run: Running) -> None:
+        os.mkfifo(tmp / 'docs' / f'.topics.md.partial-{run.proc.pid}')
+        _until(lambda pid: any((tmp / 'docs').glob('.parameters.md.partial-*')))(run)
+        time.sleep(0.05)
+    return ToolRun(['reference', '--root', str(tmp)], started,
+                   _nothing_in(tmp / 'docs', 'parameters.md', 'topics.md'))
+
+
+TOOL_RUNS: dict[str, tuple[Callable[[Path, Path], ToolRun], int]] = {
+    'sweep': (_sweep, signal.SIGINT), 'experiment_pool': (_experiment_pool, signal.SIGINT),
+    'experiment': (_experiment, signal.SIGTERM), 'calibrate': (_calibrate, signal.SIGINT),
+    'simulate': (_simulate, signal.SIGTERM), 'analyze': (_analyze, signal.SIGINT),
+    'repair': (_repair, signal.SIGINT), 'reference': (_reference, signal.SIGINT),
+}
+"""Each tool at work, and the signal it gets; rig_check and virtual_rig: below."""
+
+
+@pytest.fixture(scope='module')
+def synthetic_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A complete 40 s loop bag (about 40 MB): analyze and repair take seconds over it."""
+    bag = tmp_path_factory.mktemp('bags') / 'run'
+    t = np.arange(40_000) / 1000.0
+    write_loop_bag(bag, LoopSignals.make(t, 0.05 * np.sin(t), 0.01 * np.cos(t), np.sin(2 * t)),
+                   fast=True)
+    return bag
+
+
+def _stopped_in_one_line(run: Running, tool: str, signum: int) -> None:
+    _no_traceback(run)
+    lines = [line for line in run.lines if 'stopped by' in line]
+    assert len(lines) == 1, run.output[-3000:]
+    assert lines[0].startswith(f'{tool}: stopped by {signal.Signals(signum).name}; '), lines
+
+
+@pytest.mark.parametrize('name', list(TOOL_RUNS))
+def test_a_signal_ends_a_tool_at_work_in_time_in_one_line(
+        tmp_path: Path, synthetic_bag: Path, name: str) -> None:
+    """Ended within the limit, 128 + the signal, its processes gone, its outputs whole."""
+    make, signum = TOOL_RUNS[name]
+    tool = make(tmp_path, synthetic_bag)
+    run = Running(tool.args, private_domain_id(), session=tool.group)
+    try:
+        tool.started(run)
+        started = _descendants(run.proc.pid)
+        elapsed = run.stop_time(signum, group=tool.group)
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+    print(f'{name}: ended {elapsed:.3f} s after {signal.Signals(signum).name}')
+    assert elapsed < TOOL_STOP_S, (elapsed, run.output[-3000:])
+    assert run.proc.returncode == 128 + signum, run.output[-3000:]
+    _stopped_in_one_line(run, tool.args[0], signum)
+    assert _gone(started), started
+    tool.leaves()
+
+
+def test_a_second_signal_ends_a_tool_and_its_pool_at_once(tmp_path: Path) -> None:
+    tool = _sweep(tmp_path, tmp_path)
+    run = Running(tool.args, private_domain_id())
+    try:
+        tool.started(run)
+        started = _descendants(run.proc.pid)
+        run.proc.send_signal(signal.SIGINT)
+        time.sleep(0.002)
+        start = time.monotonic()
+        run.proc.send_signal(signal.SIGINT)
+        elapsed = run.ended_within(start)
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+    # Ended by the second signal, or by the first if its stop took less than 2 ms.
+    assert run.proc.returncode in (-signal.SIGINT, 130), run.output[-3000:]
+    assert elapsed < 0.2, elapsed
+    _no_traceback(run)
+    assert _gone(started), started
+    assert not list(tmp_path.rglob('sweep.csv'))
+
+
+def test_a_signal_ends_rig_check_mid_check_and_virtual_rig_cleanly(tmp_path: Path) -> None:
+    """rig_check waiting for the operator: 130, the port let go; virtual_rig: 0, its trace whole.
+
+    virtual_rig is a device that runs until it is stopped: its stop is its normal end, as a
+    node's is.
+    """
+    link, trace = tmp_path / 'rig', tmp_path / 'trace.csv'
+    domain = private_domain_id()
+    rig = Running(['virtual_rig', '--link', str(link), '--trace', str(trace)], domain)
+    try:
+        rig.wait_for(str(link))
+        check = Running(['rig_check', str(link), '--no-motion', '--interactive',
+                         '--wait-s', '30'], domain)
+        check.wait_for('rig_check: now')
+        elapsed = check.stop_time(signal.SIGINT)
+        print(f'rig_check: ended {elapsed:.3f} s after SIGINT')
+        assert elapsed < TOOL_STOP_S, elapsed
+        assert check.proc.returncode == 130, check.output
+        _stopped_in_one_line(check, 'rig_check', signal.SIGINT)
+        serial.Serial(str(link), exclusive=True).close()  # rig_check let the port go
+        elapsed = rig.stop_time(signal.SIGTERM)
+    finally:
+        if rig.proc.poll() is None:
+            rig.proc.kill()
+    print(f'virtual_rig: ended {elapsed:.3f} s after SIGTERM')
+    assert elapsed < TOOL_STOP_S, elapsed
+    assert rig.proc.returncode == 0, rig.output
+    _no_traceback(rig)
+    lines = trace.read_text().splitlines()
+    assert len(lines) > 100 and len({line.count(',') for line in lines}) == 1
+    assert not link.exists()

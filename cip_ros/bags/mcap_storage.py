@@ -101,7 +101,8 @@ def _uint64_le(values: list[int]) -> bytes:
     return packed.tobytes()
 
 
-def _record(record: Header | Schema | Channel | Metadata | DataEnd | Footer) -> bytes:
+def _record(record: Header | Schema | Channel | Metadata | DataEnd | Footer | ChunkIndex
+            ) -> bytes:
     builder = RecordBuilder()
     record.write(builder)
     data: bytes = builder.end()  # type: ignore[no-untyped-call]
@@ -139,7 +140,10 @@ class McapStorage:
         self.file = StorageFile(path)
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        # The summary's chunk indexes, one per chunk for the life of the file, kept as
+        # their serialised records (about 170 bytes each; the record objects take 900).
+        self._chunk_indexes = bytearray()
+        self._chunk_count = 0
         self._pending = bytearray()
         self._pending_index: dict[int, list[int]] = {}
         self.durable_counts: dict[int, int] = {}
@@ -257,12 +261,13 @@ class McapStorage:
             position += len(record)
             parts.append(record)
         self._append(b''.join(parts), keep_torn=True)
-        self._chunk_indexes.append(ChunkIndex(
+        self._chunk_indexes += _record(ChunkIndex(
             message_start_time=start_ns, message_end_time=end_ns,
             chunk_start_offset=chunk_start, chunk_length=len(chunk),
             message_index_offsets=offsets, message_index_length=position - chunk_start -
             len(chunk), compression=compression, compressed_size=len(stored),
             uncompressed_size=len(data)))
+        self._chunk_count += 1
         for cid, entries in index.items():
             self.durable_counts[cid] = self.durable_counts.get(cid, 0) + len(entries) // 2
         self.durable_start_ns = start_ns if self.durable_start_ns is None else min(
@@ -356,10 +361,13 @@ class McapStorage:
         offsets: list[SummaryOffset] = []
 
         def group(opcode: Opcode, records: list[Schema] | list[Channel] | list[Statistics] |
-                  list[ChunkIndex] | list[MetadataIndex]) -> None:
+                  list[MetadataIndex] | bytearray) -> None:
             begin = builder.count
-            for item in records:
-                item.write(builder)
+            if isinstance(records, bytearray):  # records already serialised
+                builder.write(records)
+            else:
+                for item in records:
+                    item.write(builder)
             if records:
                 offsets.append(SummaryOffset(group_opcode=opcode,
                                              group_start=summary_start + begin,
@@ -386,7 +394,7 @@ class McapStorage:
         return Statistics(
             message_count=total, schema_count=len(self._schemas),
             channel_count=len(self._channels), attachment_count=0,
-            metadata_count=metadata_count, chunk_count=len(self._chunk_indexes),
+            metadata_count=metadata_count, chunk_count=self._chunk_count,
             message_start_time=self.durable_start_ns or 0,
             message_end_time=self.durable_end_ns or 0,
             channel_message_counts=dict(sorted(self.durable_counts.items())))

@@ -14,9 +14,14 @@ Failure: an ``OSError`` (ENOSPC, EFBIG, EIO...) or an sqlite3 error while writin
 writer in the *failed* state instead of raising: the messages of the flush that failed
 are dropped, the file is cut back to its last complete chunk or transaction, later
 ``write`` calls only count what they drop, and :attr:`BagWriter.failure` says why.
-``close()`` then leaves a metadata.yaml whose counts are what the storage file holds, or,
-when even that cannot be written, no metadata.yaml and a file ``repair`` completes
-(:attr:`BagWriter.needs_repair`). Errors of the caller (an unknown topic, bytes that are
+``close()`` then leaves a metadata.yaml whose counts are what the storage file holds and
+whose ``custom_data`` says why and where the recording ends (``recording_stopped``: the
+reason and the last log time the file holds; ``recording_last_log_time_ns``), or, when
+even that cannot be written, no metadata.yaml and a file ``repair`` completes
+(:attr:`BagWriter.needs_repair`). A storage file removed underneath the writer (its
+folder deleted) is a failure too, seen at the next flush (``ENOENT``): the descriptor would
+write on into a file nobody can read; nothing is left to complete at close
+(:attr:`BagWriter.removed`). Errors of the caller (an unknown topic, bytes that are
 not bytes) raise :class:`~cip_ros.bags.errors.BagError` as before.
 
 Run metadata (controller, alpha, scenario, mode, time_base...) goes into ``custom_data``
@@ -36,6 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+import errno
 from functools import lru_cache
 import logging
 import math
@@ -161,7 +167,8 @@ class BagWriter:
     on_failure : callable, optional
         Called once, with the :class:`BagFailure`, when the writer enters the failed
         state: from the thread that wrote, with the writer's lock held (it may read the
-        writer; an exception it raises is logged, not passed on).
+        writer; an exception it raises is logged, not passed on). Without it the writer
+        logs the failure as one ERROR itself.
 
     Raises
     ------
@@ -205,6 +212,9 @@ class BagWriter:
         """After close: no metadata.yaml could be written; ``repair`` completes the bag."""
         self.flush_count = 0
         """How many chunks were written or transactions committed."""
+        self.removed = False
+        """The storage file was removed while recording (the failure says so): nothing is
+        left to complete at close."""
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -442,6 +452,8 @@ class BagWriter:
     # -- helpers -----------------------------------------------------------------------
 
     def _flush_storage(self, during: str) -> None:
+        if self._removed_underneath(during):
+            return
         try:
             if self._mcap is not None:
                 written = self._mcap.flush()
@@ -456,6 +468,22 @@ class BagWriter:
         self._last_flush_wall = time.monotonic()
         if written:
             self.flush_count += 1
+
+    def _removed_underneath(self, during: str) -> bool:
+        """Whether the storage file is gone (its folder removed): then the recording fails.
+
+        The writer's descriptor still writes into the removed file, where nothing can read
+        it and its space is freed only at close: a stat per flush sees it.
+        """
+        try:
+            there = self.storage_path.exists()
+        except OSError:
+            there = True  # cannot tell (a permission): the writes say whether it works
+        if not there and not self.removed:
+            self.removed = True
+            self._fail(FileNotFoundError(errno.ENOENT, f'{self.storage_path} was removed '
+                                         f'while recording'), during)
+        return not there
 
     def _fail(self, err: BaseException, during: str) -> None:
         """Enter the failed state: drop the pending messages, cut the file back."""
@@ -474,14 +502,28 @@ class BagWriter:
             errno=err.errno if isinstance(err, OSError) else None,
             sqlite_error=getattr(err, 'sqlite_errorname', None) if isinstance(
                 err, sqlite3.Error) else None)
-        # metadata.yaml says where and why the recording ends (custom_data).
-        self._metadata['recording_stopped'] = f'{self.failure.reason} (during {during})'
-        _LOG.error('bag %s stopped recording: %s', self.path, self.failure)
-        if self._on_failure is not None:
+        # metadata.yaml says why the recording ends and where (custom_data): the last
+        # log time the bag holds, also as a number.
+        last_ns, where = self._where_it_ends()
+        self._metadata['recording_stopped'] = f'{self.failure.reason} (during {during}); {where}'
+        self._metadata['recording_last_log_time_ns'] = last_ns
+        if self._on_failure is None:  # else the callback reports it: one line, not two
+            _LOG.error('bag %s stopped recording: %s', self.path, self.failure)
+        else:
             try:
                 self._on_failure(self.failure)
             except Exception:  # a reporting callback must not end the recording
                 _LOG.exception('bag %s: on_failure callback raised', self.path)
+
+    def _where_it_ends(self) -> tuple[int | None, str]:
+        """The last log time the storage file holds (ns; None: no message), and in words."""
+        storage = self._mcap if self._mcap is not None else self._sqlite
+        if storage is None or storage.durable_start_ns is None or \
+                storage.durable_end_ns is None:
+            return None, 'the bag holds no messages'
+        start, end = storage.durable_start_ns, storage.durable_end_ns
+        return end, (f'the bag ends at log time {end} ns, {(end - start) * 1e-9:.3f} s after '
+                     f'its first message')
 
     def _register(self, topic: _Topic, msgdef: str) -> int:
         qos_text = qos_profiles_text(topic.offered_qos)
@@ -578,6 +620,12 @@ class BagWriter:
             self._incomplete(f'metadata.yaml cannot be written ({_why(err)})')
 
     def _incomplete(self, what: str) -> None:
+        if self.removed or not self.storage_path.exists():
+            if not self.removed:  # removed after the last flush: not said before
+                self.removed = True
+                _LOG.error('bag %s was removed while recording; nothing of it is left',
+                           self.path)
+            return  # nothing to repair
         self.needs_repair = True
         _LOG.error('bag %s is incomplete: %s; `repair %s` completes it', self.path, what,
                    self.path)

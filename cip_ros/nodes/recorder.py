@@ -225,8 +225,9 @@ class Recorder(CipNode):
         inside one of their callbacks.
         """
         self.failed = reason
-        self.get_logger().error(f'recording stopped: {reason}; the bag keeps what was written '
-                                f'before (the loop runs on)')
+        kept = ('nothing of the bag is left' if self.bag.removed
+                else 'the bag keeps what was written before')
+        self.get_logger().error(f'recording stopped: {reason}; {kept} (the loop runs on)')
         if self._progress_pub is not None:  # a lock-step plant must not wait for it now
             self._progress_pub.publish(Int64(data=NOT_RECORDING))
         if self.diagnostics is not None:

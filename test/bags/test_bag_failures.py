@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import os
 from pathlib import Path
+import shutil
 import sqlite3
 import subprocess
 import sys
@@ -30,6 +32,7 @@ from cip_ros.bags import writer as writer_module
 from cip_ros.bags.errors import BagError
 from cip_ros.bags.mcap_storage import StorageFile
 from cip_ros.bags.repair import repair_bag
+from cip_ros.bags.sqlite_storage import Sqlite3Storage
 from cip_ros.bags.writer import BagFailure, BagWriter, qos_profile_yaml, ros_typestore
 from cip_ros.testing.synthetic import accel_stamped_cdr, joint_state_cdr
 
@@ -451,6 +454,102 @@ def test_a_bag_without_room_for_metadata_yaml_is_left_for_repair(
         with pytest.raises(BagError, match='no metadata.yaml.*repair'):
             load_run(bag)
         assert _check_consistent(bag, writer) == 'repaired'
+
+
+def _io_error_once(monkeypatch: pytest.MonkeyPatch, storage: str, at_call: int) -> None:
+    """The ``at_call``-th chunk write (sqlite3: transaction) fails with an I/O error, once.
+
+    MCAP: the storage file's write raises ``OSError(EIO)``, nothing of it written (a bad
+    sector, a USB disk that hiccups). sqlite3 never raises an ``OSError``: SQLite turns
+    the failed write into ``SQLITE_IOERR_WRITE`` ("disk I/O error"), raised here in the
+    committer's transaction, which SQLite has rolled back by then.
+    """
+    calls = [0]
+
+    def failing() -> bool:
+        calls[0] += 1
+        return calls[0] == at_call
+
+    if storage == 'mcap':
+        real = StorageFile.write_all
+
+        def write_all(self: StorageFile, data: bytes | bytearray | memoryview) -> None:
+            if failing():
+                raise OSError(errno.EIO, os.strerror(errno.EIO))
+            real(self, data)
+        monkeypatch.setattr(StorageFile, 'write_all', write_all)
+        return
+    real_commit = Sqlite3Storage._commit
+
+    def commit(self: Sqlite3Storage, rows: list[tuple[int, int, bytes]]) -> None:
+        if failing():
+            err = sqlite3.OperationalError('disk I/O error')
+            err.sqlite_errorname = 'SQLITE_IOERR_WRITE'  # type: ignore[attr-defined]
+            raise err
+        real_commit(self, rows)
+    monkeypatch.setattr(Sqlite3Storage, '_commit', commit)
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_an_io_error_stops_the_recording_and_the_bag_says_where_it_ends(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, storage: str) -> None:
+    """EIO on one write: recording stops with the reason; what came before reads back."""
+    _io_error_once(monkeypatch, storage, at_call=15)
+    failures: list[BagFailure] = []
+    bag = tmp_path / 'bag'
+    writer = _record(bag, storage, failures=failures)
+    monkeypatch.undo()
+    assert writer.failed and writer.failure is not None and failures == [writer.failure]
+    if storage == 'mcap':
+        assert writer.failure.errno == errno.EIO
+        assert writer.failure.reason == os.strerror(errno.EIO)
+    else:
+        assert writer.failure.sqlite_error == 'SQLITE_IOERR_WRITE'
+        assert writer.failure.reason == 'disk I/O error'
+    kept = sum(writer.message_counts.values())
+    assert 0 < kept < 2000 * 3 and kept + writer.dropped_messages == 2000 * 3
+    assert _check_consistent(bag, writer) == 'indexed'
+    # Where it ends: the newest message read back, in the metadata in words and as a number.
+    with AnyReader([bag]) as reader:
+        stamps = [timestamp for _, timestamp, _ in reader.messages()]
+    first, last = min(stamps), max(stamps)
+    custom = _info(bag)['custom_data']
+    assert custom['recording_stopped'] == (
+        f'{writer.failure.reason} (during flush); the bag ends at log time {last} ns, '
+        f'{(last - first) * 1e-9:.3f} s after its first message')
+    assert json.loads(custom['recording_last_log_time_ns']) == last
+    assert load_run(bag).metadata['recording_last_log_time_ns'] == last
+    info = _info(bag)
+    assert info['starting_time']['nanoseconds_since_epoch'] + info['duration']['nanoseconds'] \
+        == last
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_a_folder_removed_underneath_the_writer_ends_the_recording_in_one_line(
+        tmp_path: Path, storage: str, caplog: pytest.LogCaptureFixture) -> None:
+    """Seen at the next flush (the descriptor would write on into a removed file).
+
+    Without an ``on_failure`` callback the writer says so itself, in one ERROR.
+    """
+    bag = tmp_path / 'bag'
+    writer = BagWriter(bag, storage=storage, flush_period_s=0.05)
+    messages = _messages(1000)
+    with mock.patch.object(writer_module.time, 'monotonic', return_value=0.0), writer, \
+            caplog.at_level(logging.ERROR):
+        for topic, msgtype in TOPICS:
+            writer.add_topic(topic, msgtype, 'reliable')
+        for k, (topic, log, data) in enumerate(messages):
+            if k == len(messages) // 2:
+                shutil.rmtree(bag)
+            writer.write(topic, log, data)
+    assert writer.failed and writer.failure is not None
+    assert writer.failure.errno == errno.ENOENT
+    assert writer.failure.reason == f'{writer.storage_path} was removed while recording'
+    assert writer.removed and not writer.needs_repair and not bag.exists()
+    assert writer.dropped_messages >= len(messages) // 2  # all since the removal
+    assert sum(writer.message_counts.values()) + writer.dropped_messages == len(messages)
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and 'was removed while recording' in errors[0], errors
 
 
 CHILD = textwrap.dedent("""

@@ -5,40 +5,60 @@
   (whose executor queue never empties), in real time, and while a lock-step plant waits
   for a recorder that is stopped; a recording comes out complete.
 - A second signal ends the process at once, and ``repair`` completes its bag.
+- Each node executable alone (as ``ros2 run`` starts it; plant_sim in both modes,
+  rig_bridge configured on a virtual device) ends within the limit with exit code 0, and
+  rig_graph, balancing on a virtual device, DISARMs it before it ends.
 - Each command-line tool, stopped at work, ends within ``stopping.STOP_LIMIT_S`` in one
   line, with exit code 128 + the signal (virtual_rig: 0), its pool's processes gone, and
   its outputs complete or as they were (cip_ros.tools.stopping).
-- A recorder that cannot write (a full disk, for both storages) or that stops answering
-  never holds up a lock-step loop: the run ends normally, the bag says where and why it
-  ends, and the failure is logged under the recorder.
+- A recorder that cannot write (a full disk, its bag folder removed, for both storages)
+  or that stops answering never holds up a lock-step loop: the run ends normally, the bag
+  says where and why it ends, and the failure is logged under the recorder, in one line.
+- A real-time recorder on sqlite3 recommends mcap at start.
 
 The processes are real executables; each run has its own ROS_DOMAIN_ID.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 import contextlib
 from dataclasses import dataclass
 import os
 from pathlib import Path
 import resource
+import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
+from typing import Any
 
-from graph_tools import private_domain_id, ros_env
+from graph_tools import (
+    call,
+    fresh_domain_id,
+    private_domain_id,
+    ros_context,
+    ros_env,
+    spin_until,
+)
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
 import numpy as np
 import pytest
+from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.impl.rcutils_logger import RcutilsLogger
+from rclpy.node import Node
+from rig_tools import ProcessRig, realtime_args, start_rigs
 import serial
 import yaml
 
 from cip_ros.analysis import load_run
 from cip_ros.bags.repair import repair_bag
 from cip_ros.core.scenarios import config_dir
-from cip_ros.ros.spin import STOP_LIMIT_S
+from cip_ros.device.protocol import DeviceMode, Fault, Status
+from cip_ros.ros.spin import EXIT_OK, STOP_LIMIT_S
 from cip_ros.testing.synthetic import LoopSignals, write_loop_bag
 from cip_ros.tools import stopping
 
@@ -283,6 +303,30 @@ def test_a_full_disk_in_lockstep_ends_the_recording_not_the_run(
     kept = load_run(bag).series('encoder/counts').count
     assert 100 < kept < 6001, kept
     assert os.path.getsize(next(bag.glob('bag_0.*'))) <= 2_000_000
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_a_bag_folder_removed_mid_run_ends_in_one_line_not_a_hang(
+        tmp_path: Path, storage: str) -> None:
+    """Lock-step, 3 s: the folder goes once the file holds some samples; the run ends."""
+    bag = tmp_path / 'bag'
+    run = Running(['sim_graph', '--record', '--ros-args', '-p', 'sim.duration_s:=3.0',
+                   '-p', f'recorder.bag_path:={bag}', '-p', f'recorder.storage:={storage}'],
+                  private_domain_id())
+    storage_file = bag / f'bag_0.{"mcap" if storage == "mcap" else "db3"}'
+    deadline = time.monotonic() + START_S
+    while not (storage_file.exists() and storage_file.stat().st_size > 100_000):
+        assert run.proc.poll() is None and time.monotonic() < deadline, run.output[-3000:]
+        time.sleep(0.005)
+    shutil.rmtree(bag)
+    code = run.finish(timeout=60.0)
+    assert code == EXIT_OK, run.output[-3000:]
+    _no_traceback(run)
+    assert 'finished 3001 samples' in run.output, run.output[-3000:]
+    errors = [line for line in run.lines if '[ERROR]' in line]
+    assert len(errors) == 1 and '[cip.recorder]: recording stopped: ' in errors[0], errors
+    assert f'{bag}/bag_0.' in errors[0] and 'was removed while recording' in errors[0]
+    assert not bag.exists()
 
 
 # The command-line tools (cip_ros.tools.stopping), each stopped while at work.
@@ -547,3 +591,165 @@ def test_a_signal_ends_rig_check_mid_check_and_virtual_rig_cleanly(tmp_path: Pat
     lines = trace.read_text().splitlines()
     assert len(lines) > 100 and len({line.count(',') for line in lines}) == 1
     assert not link.exists()
+
+
+# Each node executable on its own, as `ros2 run cip_ros NAME` starts it, and the rig's.
+
+ROOT = Path(__file__).resolve().parents[2]
+NODE_READY = 'cip_stop_probe'
+"""An unknown parameter: the node names it in a WARN line as it declares its parameters,
+the last step before it spins."""
+ALONE: dict[str, tuple[str, list[str], int]] = {
+    'plant_sim': ('plant_sim', ['-p', 'mode:=realtime'], signal.SIGTERM),
+    'plant_sim_lockstep': ('plant_sim', ['-p', 'mode:=lockstep'], signal.SIGINT),
+    'encoder_driver': ('encoder_driver', ['-p', 'mode:=realtime'], signal.SIGINT),
+    'state_estimator': ('state_estimator', ['-p', 'mode:=realtime'], signal.SIGINT),
+    'controller': ('controller', ['-p', 'mode:=realtime'], signal.SIGTERM),
+    'stepper_driver': ('stepper_driver', ['-p', 'mode:=realtime'], signal.SIGINT),
+    'rig_bridge': ('rig_bridge', ['-p', 'mode:=realtime'], signal.SIGTERM),
+}
+"""Test id -> (executable, its parameters, the signal it gets). Alone, each waits for its
+inputs (plant_sim in real time runs its 1 kHz loop; in lock-step it waits for its
+subscribers); rig_bridge is configured first: the device's port open, the handshake done."""
+
+
+@dataclass
+class Alone:
+    """The executables of :data:`ALONE`, started at once, each on a domain of its own."""
+
+    runs: dict[str, Running]
+    domains: dict[str, int]
+    link: Path
+    """rig_bridge's device (``virtual_rig --link``)."""
+
+
+@pytest.fixture(scope='module')
+def alone(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Alone]:
+    """Start them concurrently: their imports overlap, so the whole costs one start-up."""
+    folder = tmp_path_factory.mktemp('alone')
+    link = folder / 'rig'
+    rig = ProcessRig(folder, 'bridge_rig', ['--link', str(link)])
+    domains = {name: private_domain_id() for name in ALONE}
+    runs: dict[str, Running] = {}
+    try:
+        for name, (exe, args, _) in ALONE.items():
+            if exe == 'rig_bridge':
+                rig.wait_for_path()  # the link is there
+                args = [*args, '-p', f'rig.port:={link}']
+            runs[name] = Running([exe, '--ros-args', *args, '-p', f'{NODE_READY}:=1'],
+                                 domains[name])
+        yield Alone(runs, domains, link)
+    finally:
+        for run in runs.values():
+            if run.proc.poll() is None:
+                run.proc.kill()
+            run.finish()
+        rig.close()
+
+
+def _configure(domain: int, node: str) -> bool:
+    """The lifecycle transition configure of ``node``, from a context of the test's own."""
+    with ros_context(domain) as context:
+        probe = Node('stop_probe', context=context)
+        executor = EventsExecutor(context=context)
+        executor.add_node(probe)
+        try:
+            client: Any = probe.create_client(ChangeState, f'{node}/change_state')
+            assert spin_until(executor, client.service_is_ready, START_S), node
+            request = ChangeState.Request()
+            request.transition = Transition(id=Transition.TRANSITION_CONFIGURE)
+            return bool(call(executor, client.call_async(request), 30.0).success)
+        finally:
+            executor.shutdown()
+            probe.destroy_node()
+
+
+@pytest.mark.parametrize('name', list(ALONE))
+def test_a_signal_ends_each_node_executable_alone_in_time(alone: Alone, name: str) -> None:
+    """Spinning on its own: ended within the limit, exit code 0 (a stop is a node's end)."""
+    run, (executable, _, signum) = alone.runs[name], ALONE[name]
+    run.wait_for(f"parameter '{NODE_READY}' given to /cip/{executable}")
+    if executable == 'rig_bridge':
+        assert _configure(alone.domains[name], f'/cip/{executable}'), run.output[-3000:]
+        run.wait_for('configured: cip-virtual-rig')
+    time.sleep(0.3)  # spinning
+    elapsed = run.stop_time(signum)
+    print(f'{name}: ended {elapsed:.3f} s after {signal.Signals(signum).name}')
+    assert run.proc.returncode == EXIT_OK, run.output[-3000:]
+    assert elapsed < STOP_LIMIT_S + STOP_MARGIN_S, (elapsed, run.output[-3000:])
+    _no_traceback(run)
+    if executable == 'rig_bridge':  # it let the device's port go
+        serial.Serial(str(alone.link), exclusive=True).close()
+
+
+RIG_PARAMS = ['--params-file', str(ROOT / 'config' / 'cip_ros.yaml'),
+              '-p', 'rig.command_timeout_s:=0.1', '-p', 'safety.command_timeout_s:=0.1']
+"""As test/nodes/test_rig_graph.py runs rig_graph: a device timeout of 0.1 s."""
+
+
+def test_a_signal_ends_rig_graph_with_the_cart_stopped_first(tmp_path: Path) -> None:
+    """Balancing on a virtual device: SIGINT, the bridge DISARMs, then the process ends.
+
+    The bridge logs the outputs off once the device's STATE says so, before the nodes are
+    gone; the device's trace shows the stop as a DISARM (no command timeout of its own).
+    """
+    rig = start_rigs(tmp_path, {'rig': ['--hold']})['rig']
+    run = Running(['rig_graph', '--ros-args', *RIG_PARAMS, '-p', f'rig.port:={rig.path}',
+                   *realtime_args()], private_domain_id())
+    try:
+        run.wait_for('active: the device is armed')
+        rig.wait(lambda r: bool(r.status & Status.COMMAND_APPLIED), START_S,
+                 'the first applied COMMAND')
+        time.sleep(0.5)
+        armed = rig.last()
+        elapsed = run.stop_time(signal.SIGINT)
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+        rig.close()  # the device ticks on after the host's end: its trace holds the stop
+    rig.read()
+    print(f'rig_graph: ended {elapsed:.3f} s after SIGINT')
+    assert run.proc.returncode == EXIT_OK, run.output[-3000:]
+    assert elapsed < STOP_LIMIT_S + STOP_MARGIN_S, (elapsed, run.output[-3000:])
+    _no_traceback(run)
+    # Said by the bridge once the device's STATE showed the outputs off, so before the end.
+    assert 'inactive: the device is disarmed, its outputs are off' in run.output, \
+        run.output[-3000:]
+    after = [r for r in rig.rows if r.t_us > armed.t_us]
+    stop = next(r for r in after if r.mode == DeviceMode.DISARMED)
+    assert stop.rate_millisteps_s == 0 and not stop.status & Status.OUTPUTS_ENABLED, stop
+    assert all(r.mode == DeviceMode.DISARMED for r in after[after.index(stop):])
+    assert not any(r.faults & Fault.COMMAND_TIMEOUT for r in rig.rows), 'a device timeout'
+
+
+def test_a_real_time_recorder_on_sqlite3_recommends_mcap(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Item 9 of issue 22: sqlite3 in real time warns at start; mcap, or lock-step, does not."""
+    import rclpy
+
+    from cip_ros.nodes.recorder import Recorder
+    warnings: list[str] = []
+    real = RcutilsLogger.warning
+
+    def warning(self: RcutilsLogger, message: str, **kwargs: Any) -> bool:
+        warnings.append(message)
+        return bool(real(self, message, **kwargs))
+    monkeypatch.setattr(RcutilsLogger, 'warning', warning)
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
+    recommended = {}
+    for mode, storage in (('realtime', 'sqlite3'), ('realtime', 'mcap'),
+                          ('lockstep', 'sqlite3')):
+        warnings.clear()
+        rclpy.init(args=['--ros-args', '-p', f'mode:={mode}', '-p',
+                         f'recorder.storage:={storage}', '-p',
+                         f'recorder.bag_path:={tmp_path / f"{mode}_{storage}"}'])
+        try:
+            Recorder().destroy_node()
+        finally:
+            rclpy.try_shutdown()
+        recommended[mode, storage] = [w for w in warnings if 'recorder.storage:=mcap' in w]
+    line, = recommended['realtime', 'sqlite3']
+    assert line.startswith('recorder.storage = sqlite3 in real time: ') and \
+        'recorder.storage:=mcap is recommended' in line, line
+    assert recommended['realtime', 'mcap'] == recommended['lockstep', 'sqlite3'] == []
+    assert (tmp_path / 'realtime_sqlite3' / 'metadata.yaml').is_file()

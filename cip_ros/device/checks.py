@@ -49,6 +49,21 @@ def device_limits(config: Config) -> Configure:
     return Configure(0, max_rate, accel, accel, round(rig.command_timeout_s * 1e6), int(mode))
 
 
+def resolution_mismatches(identity: Identity, config: Config
+                          ) -> list[tuple[str, int, str, float]]:
+    """The resolutions an IDENTITY reports that differ from ``config``'s.
+
+    Each as (IDENTITY field, the device's value, the host's parameter, its value).
+    """
+    return [(name, device, parameter, host) for name, device, host, parameter in (
+        ('cart_counts_per_m', identity.cart_counts_per_m, config.encoder.cart_counts_per_m,
+         'encoder.cart_counts_per_m'),
+        ('pendulum_counts_per_rev', identity.pendulum_counts_per_rev,
+         config.encoder.pendulum_counts_per_rev, 'encoder.pendulum_counts_per_rev'),
+        ('steps_per_m', identity.steps_per_m, config.stepper.microsteps_per_m,
+         'stepper.microsteps_per_m')) if device != host]
+
+
 def check_identity(identity: Identity, config: Config, limits: Configure) -> None:
     """Raise DeviceError unless the device fits ``config`` and accepts ``limits``."""
     problems = []
@@ -57,15 +72,8 @@ def check_identity(identity: Identity, config: Config, limits: Configure) -> Non
         problems.append(f'it ticks every {identity.tick_us} us; protocol version 1 ticks every '
                         f'{TICK_US} us and sample_rate_hz = {config.sample_rate_hz:g} needs '
                         f'{period_us:g} us')
-    for name, device, host, parameter in (
-            ('cart_counts_per_m', identity.cart_counts_per_m, config.encoder.cart_counts_per_m,
-             'encoder.cart_counts_per_m'),
-            ('pendulum_counts_per_rev', identity.pendulum_counts_per_rev,
-             config.encoder.pendulum_counts_per_rev, 'encoder.pendulum_counts_per_rev'),
-            ('steps_per_m', identity.steps_per_m, config.stepper.microsteps_per_m,
-             'stepper.microsteps_per_m')):
-        if device != host:
-            problems.append(f'it reports {name} = {device}, but {parameter} = {host:g}')
+    for name, device, parameter, host in resolution_mismatches(identity, config):
+        problems.append(f'it reports {name} = {device}, but {parameter} = {host:g}')
     for name, wanted, largest, source in (
             ('max_rate_millisteps_s', limits.max_rate_millisteps_s,
              identity.max_rate_millisteps_s, 'stepper.max_velocity_m_s'),

@@ -32,7 +32,7 @@ from typing import Any, NamedTuple, Protocol
 from cobs import cobs  # type: ignore[import-untyped]
 
 from cip_ros.core.config import Config
-from cip_ros.device.checks import firmware_text
+from cip_ros.device.checks import firmware_text, resolution_mismatches
 from cip_ros.device.codec import crc16, encode, encode_payload, frame_payload
 from cip_ros.device.errors import LinkError
 from cip_ros.device.link import LinkCounters, LinkEvent, SerialLink
@@ -1202,15 +1202,8 @@ def identity_problems(i: Identity, expected: Config) -> list[str]:
     problems = []
     if i.tick_us != TICK_US:
         problems.append(f'tick_us = {i.tick_us}, protocol version 1 ticks every {TICK_US}')
-    for name, value, wanted, parameter in (
-            ('cart_counts_per_m', i.cart_counts_per_m, expected.encoder.cart_counts_per_m,
-             'encoder.cart_counts_per_m'),
-            ('pendulum_counts_per_rev', i.pendulum_counts_per_rev,
-             expected.encoder.pendulum_counts_per_rev, 'encoder.pendulum_counts_per_rev'),
-            ('steps_per_m', i.steps_per_m, expected.stepper.microsteps_per_m,
-             'stepper.microsteps_per_m')):
-        if value != wanted:
-            problems.append(f'{name} = {value}, but {parameter} = {wanted:g}')
+    for name, value, parameter, wanted in resolution_mismatches(i, expected):
+        problems.append(f'{name} = {value}, but {parameter} = {wanted:g}')
     if i.max_rate_millisteps_s < 1 or i.max_accel_steps_s2 < 1:
         problems.append(f'max_rate_millisteps_s = {i.max_rate_millisteps_s} and '
                         f'max_accel_steps_s2 = {i.max_accel_steps_s2} must be >= 1')

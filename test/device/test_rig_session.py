@@ -13,6 +13,7 @@ a shared two-core machine; ``rig.lost_after_s`` is 1 s here for the same reason.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+import contextlib
 import math
 import time
 
@@ -234,6 +235,19 @@ def rigs() -> Iterator[Callable[..., ThreadRig]]:
         rig.close()
 
 
+@contextlib.contextmanager
+def _streaming(path: str) -> Iterator[RigSession]:
+    """A session connected, armed and streaming; closed at the end."""
+    session = _session(path)
+    try:
+        session.connect()
+        session.arm()
+        session.streaming = True
+        yield session
+    finally:
+        session.close()
+
+
 def _session(path: str, **params: object) -> RigSession:
     return RigSession(from_flat({'mode': 'realtime', 'rig.port': path, 'rig.lost_after_s': 1.0,
                                  'rig.reply_timeout_s': 2.0, **params}))
@@ -310,11 +324,7 @@ def test_session_streams_unwrapped_counts_and_commands_the_cart(
 def test_idle_timeout_rearms_on_the_first_command_only_from_rest_after_motion(
         rigs: Callable[..., ThreadRig]) -> None:
     rig = rigs()
-    session = _session(rig.path)
-    try:
-        session.connect()
-        session.arm()
-        session.streaming = True
+    with _streaming(rig.path) as session:
         loop = Loop(session, lambda s: 0.0)
         # No command within the timeout: the device disarms itself (an idle timeout).
         loop.run(lambda: session.counters['idle_timeouts'] == 1, commanding=False)
@@ -347,18 +357,12 @@ def test_idle_timeout_rearms_on_the_first_command_only_from_rest_after_motion(
         loop.run(lambda: rig.core.steps_total > before + 10)
         assert session.counters['rearms'] == 2
         assert session.stopped is None and session.following
-    finally:
-        session.close()
 
 
 def test_a_command_that_would_arrive_expired_is_not_sent(
         rigs: Callable[..., ThreadRig]) -> None:
     rig = rigs()
-    session = _session(rig.path)
-    try:
-        session.connect()
-        session.arm()
-        session.streaming = True
+    with _streaming(rig.path) as session:
         samples: list[Sample] = []
         deadline = time.monotonic() + WAIT_S
         while session.counters['commands_expired'] < 20:
@@ -370,8 +374,6 @@ def test_a_command_that_would_arrive_expired_is_not_sent(
         assert session.counters['commands_sent'] == 0
         assert session.flag_counts['COMMAND_STALE'] == 0  # the device saw none expire
         assert 'commands_expired' in session.grown()
-    finally:
-        session.close()
 
 
 def test_a_loop_that_cannot_answer_in_time_stops_rearming_and_waits_for_the_operator(
@@ -379,11 +381,7 @@ def test_a_loop_that_cannot_answer_in_time_stops_rearming_and_waits_for_the_oper
     # STATEs reach the host 30 ms after their latch: every COMMAND arrives expired, and
     # every ARM (on a 30 ms old STATE, within its 50 ms) is accepted.
     rig = rigs(faults=Faults(delay_ms=30.0))
-    session = _session(rig.path)
-    try:
-        session.connect()
-        session.arm()
-        session.streaming = True
+    with _streaming(rig.path) as session:
         loop = Loop(session, lambda s: 0.0)
         loop.run(lambda: session.held is not None)
         assert session.counters['rearms'] == FUTILE_REARMS
@@ -399,8 +397,6 @@ def test_a_loop_that_cannot_answer_in_time_stops_rearming_and_waits_for_the_oper
         assert all(session.held in r for r in loop.refusals[refused:])
         session.arm()  # the operator's
         assert session.held is None and session.following
-    finally:
-        session.close()
 
 
 def test_refusals_name_the_problem(rigs: Callable[..., ThreadRig]) -> None:
